@@ -128,7 +128,14 @@ def run(args) -> int:
         port = args.port
         if port is None:
             port = DEFAULT_PORT if _free(DEFAULT_PORT) else 0  # 0: the sink picks a free port and prints it
-        viewer = WebSocketSink("127.0.0.1", port, name="viewer", static_dir=VIEWER_DIR, robot_sinks=[robot])
+        viewer = WebSocketSink(
+            "127.0.0.1",
+            port,
+            name="viewer",
+            option="--port",  # the demo's own option: errors (port in use) name it
+            static_dir=VIEWER_DIR,
+            robot_sinks=[robot],
+        )
         sinks.append(viewer)
     print(f"speech: {audio_spec}", file=sys.stderr)
     meta = runner.meta

@@ -1,8 +1,10 @@
 """Avatar sink options for ``speechact stream``: ``--ws``, ``--vmc``, ``--viewer`` (issue #6).
 
 - ``--ws [HOST:PORT]``: WebSocket stream of frames (``speechact.driver.sinks.ws``), default
-  127.0.0.1:8765; another host (e.g. 0.0.0.0) only when named. ``--ws-token`` (or the
-  environment variable ``SPEECHACT_WS_TOKEN``) makes clients present a token.
+  127.0.0.1:8765; another host (e.g. 0.0.0.0) only when named, with a warning when there is no
+  token. ``--ws-token`` (or the environment variable ``SPEECHACT_WS_TOKEN``) makes clients
+  present a token. Browser pages may connect only from loopback origins (any port) unless
+  ``--ws-allow-origin ORIGIN`` (repeatable, or ``*``) names theirs; others get HTTP 403.
 - ``--vmc [HOST:PORT]``: VMC protocol over OSC/UDP (``speechact.driver.sinks.vmc``), default
   127.0.0.1:39539, ``--vmc-fps`` messages per second (default 30).
 - ``--viewer PORT``: a live browser viewer on http://127.0.0.1:PORT/ (same WebSocket protocol,
@@ -25,6 +27,7 @@ EPILOG = """\
 avatar examples:
   --ws                      ws://127.0.0.1:8765/ (JSON; add ?format=binary for float32)
   --ws 0.0.0.0:9000 --ws-token s3cret   reachable from the LAN, clients add ?token=s3cret
+  --ws --ws-allow-origin https://app.example:8443   a web app served from elsewhere may connect
   --vmc                     VMC to a VTuber app on this machine (VSeeFace: receiver port 39539)
   --vmc 192.168.1.20:39540 --vmc-fps 60
   --viewer 8080             open http://127.0.0.1:8080/ in a browser
@@ -48,6 +51,14 @@ def add_arguments(p) -> None:
         "--ws-token",
         metavar="TOKEN",
         help=f"clients must send ?token=TOKEN or 'Authorization: Bearer TOKEN' (also ${TOKEN_ENV})",
+    )
+    g.add_argument(
+        "--ws-allow-origin",
+        metavar="ORIGIN",
+        action="append",
+        default=[],
+        help="also accept browser pages from ORIGIN (SCHEME://HOST[:PORT]; repeatable; * for any); "
+        "by default only pages on localhost/127.0.0.1/[::1] (and non-browser clients) may connect",
     )
     g.add_argument(
         "--vmc",
@@ -78,10 +89,15 @@ def from_args(args, robot_sinks=()) -> list:
     from speechact.driver.sinks.ws import WebSocketSink, parse_endpoint
 
     token = getattr(args, "ws_token", None) or os.environ.get(TOKEN_ENV) or None
+    origins = tuple(getattr(args, "ws_allow_origin", None) or ())
     sinks: list = []
     if getattr(args, "ws", None):
         host, port = parse_endpoint(args.ws, option="--ws", default_port=8765)
-        sinks.append(WebSocketSink(host, port, token=token, name="ws", robot_sinks=robot_sinks))
+        sinks.append(
+            WebSocketSink(
+                host, port, token=token, name="ws", robot_sinks=robot_sinks, allowed_origins=origins
+            )
+        )
     if getattr(args, "vmc", None):
         from speechact.driver.sinks.vmc import DEFAULT_PORT, VmcSink
 
@@ -98,6 +114,7 @@ def from_args(args, robot_sinks=()) -> list:
                 name="viewer",
                 static_dir=VIEWER_DIR,
                 robot_sinks=robot_sinks,
+                allowed_origins=origins,
             )
         )
     return sinks

@@ -18,12 +18,22 @@ Protocol (schema ``speechact.avatar``, version 1). Connect to ``ws://HOST:PORT/`
   little-endian ``poses[165] trans[3] expressions[100] joints[165]`` (1748 bytes in all); the
   hello's ``binary`` entry lists each field's byte offset and count. Binary frames carry no
   robot commands (ask for JSON for those).
+- Origin: browsers send the page's origin with the upgrade request, and any page the user has
+  open may try to connect. Accepted by default: no ``Origin`` (non-browser clients) and the
+  loopback origins ``http(s)://localhost|127.0.0.1|[::1]`` with any port (which includes the
+  viewer's own page); ``allowed_origins`` (``--ws-allow-origin ORIGIN``, repeatable, or ``*``
+  for any) adds more. Other origins are refused with HTTP 403 before the upgrade (by websockets'
+  own ``origins`` check) and the first refusal of each origin is logged in one line.
 - Client -> server: only ``{"type": "format", "format": "json" | "binary"}`` (answered with
   ``{"type": "format", "format": ...}``; frames after it use the new encoding). Anything else
-  closes the connection: a binary message with 1003, bad JSON or an unknown request with 1008,
-  an oversized one (> 4 KiB) with 1009, each with a reason.
+  closes the connection: a binary message with 1003, bad JSON (including nesting too deep to
+  parse) or an unknown request with 1008, an oversized one (> 4 KiB) with 1009, each with a
+  reason, and one log line naming the client (never a traceback).
 - A frame with NaN/inf values is not sent (counted as ``frames_not_finite``).
 - The server pings every 20 s; a client that does not answer within 20 s is disconnected.
+
+Binding an address that is not loopback without a token prints a warning: the stream is then
+readable by anyone who can reach the port.
 
 Each client has its own bounded queue (``client_queue_frames``, default 30 = 1 s) and send
 task; when a client cannot keep up its oldest queued frames are dropped and counted, so the
@@ -35,12 +45,16 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import ipaddress
 import json
+import logging
 import mimetypes
+import re
 import socket
 import struct
 import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import parse_qs
@@ -80,6 +94,14 @@ STOP_TIMEOUT_S = 5.0
 CLOSE_TIMEOUT_S = 1.0
 FLUSH_TIMEOUT_S = 1.0
 DEFAULT_HOST = "127.0.0.1"
+# Origins accepted without being named: none (non-browser clients send no Origin header) and a
+# page served from this machine's loopback names, any port.
+LOOPBACK_ORIGIN_RE = re.compile(r"https?://(localhost|127\.0\.0\.1|\[::1\])(:[0-9]{1,5})?")
+_ORIGIN_RE = re.compile(r"[a-z][a-z0-9+.-]*://[^/\s?#]+")
+ANY_ORIGIN = "*"
+# Log lines about misbehaving clients (bad messages, refused origins) stop after this many, so
+# that a page reconnecting in a loop cannot flood the operator's terminal; stats keep counting.
+MAX_CLIENT_LOG_LINES = 20
 
 
 def parse_endpoint(
@@ -110,6 +132,83 @@ def parse_endpoint(
     if not 0 <= port <= 65535:
         raise InputError(f"{option} {spec!r}: port must be 0..65535, got {port}")
     return host, port
+
+
+def normalize_origin(value: str, *, option: str = "--ws-allow-origin") -> str:
+    """An origin as browsers send it (``scheme://host[:port]``, lower case), or ``*`` (any).
+
+    ``null`` (sent by pages opened from files and sandboxed frames) is accepted only when named.
+    """
+    s = str(value).strip()
+    if s == ANY_ORIGIN or s == "null":
+        return s
+    s = s.lower().removesuffix("/")
+    if not _ORIGIN_RE.fullmatch(s):
+        raise InputError(
+            f"{option} {value!r}: expected SCHEME://HOST[:PORT] without a path "
+            "(e.g. https://app.example:8443), null, or * for any origin"
+        )
+    return s
+
+
+def origin_filter(allowed_origins: Sequence[str] = ()) -> list | None:
+    """The ``origins`` list for websockets' ``serve``: None (no check) if ``*`` is among them."""
+    extra = [normalize_origin(o) for o in allowed_origins]
+    if ANY_ORIGIN in extra:
+        return None
+    return [None, LOOPBACK_ORIGIN_RE, *extra]
+
+
+def is_loopback_host(host: str) -> bool:
+    """True for a loopback address or the name ``localhost``."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_client_message(message) -> str:
+    """The format a client message asks for; ``_BadInput`` (close code, reason) for anything else.
+
+    Defensive: the message comes from the network. Nesting too deep for the JSON parser is bad
+    JSON like any other, and nothing of the client's data is formatted beyond a short prefix.
+    """
+    if isinstance(message, bytes):
+        raise _BadInput(1003, "binary messages are not accepted; send JSON text")
+    try:
+        req = json.loads(message)
+    except (ValueError, RecursionError):
+        raise _BadInput(1008, 'not JSON; expected {"type": "format", "format": "json"|"binary"}') from None
+    if not isinstance(req, dict) or req.get("type") != "format":
+        kind = req.get("type") if isinstance(req, dict) else req
+        raise _BadInput(1008, f"unknown request {_short(kind)}; the only request is type 'format'")
+    fmt = req.get("format")
+    if fmt not in FORMATS:
+        raise _BadInput(1008, f"format {_short(fmt)}: expected json or binary")
+    return fmt
+
+
+def _short(value) -> str:
+    """A short, safe description of a client's JSON value (no repr of nested containers)."""
+    if isinstance(value, str):
+        return repr(value[:40])
+    if value is None or isinstance(value, (bool, int, float)):
+        return repr(value)[:40]
+    return f"of type {type(value).__name__}"
+
+
+class _OneLineLog(logging.LoggerAdapter):
+    """websockets' logger, minus tracebacks: an exception becomes ``: Type: message`` on one line."""
+
+    def process(self, msg, kwargs):
+        exc = kwargs.pop("exc_info", None)
+        if exc:
+            e = sys.exc_info()[1] if exc is True else (exc[1] if isinstance(exc, tuple) else exc)
+            if e is not None:
+                msg = f"{msg}: {type(e).__name__}: {str(e)[:200]}"
+        return msg, kwargs
 
 
 def encode_json_frame(frame: MotionFrame, joints: np.ndarray, robots: dict | None) -> str:
@@ -186,6 +285,7 @@ class _BadInput(Exception):
 @dataclass(eq=False)
 class _Client:
     ws: ServerConnection
+    peer: str
     fmt: str
     queue: asyncio.Queue
     sent: int = 0
@@ -215,7 +315,10 @@ class WebSocketSink:
     skeleton: for joint positions of frames that lack them (default: the bundled body model).
     client_queue_frames: per-client backlog before the oldest frames are dropped.
     max_clients: further connections are refused with HTTP 503.
-    announce: where ``open`` prints the URL (None: silent).
+    allowed_origins: browser origins accepted besides the loopback ones (``"*"``: any origin).
+    option: the command-line option named in error messages (default ``--NAME``).
+    announce: where ``open`` prints the URL, and where warnings and dropped clients are
+        logged, one line each (None: silent).
     """
 
     def __init__(
@@ -230,6 +333,8 @@ class WebSocketSink:
         skeleton: Skeleton | None = None,
         client_queue_frames: int = 30,
         max_clients: int = 64,
+        allowed_origins: Sequence[str] = (),
+        option: str | None = None,
         announce=sys.stderr,
     ):
         if client_queue_frames < 1:
@@ -237,6 +342,8 @@ class WebSocketSink:
         if token is not None and not token:
             raise InputError("--ws-token: the token must not be empty")
         self.name = name
+        self.option = option or f"--{name}"
+        self.origins = origin_filter(allowed_origins)
         self.host, self._port_requested = host, int(port)
         self.token = token
         self.static_dir = None if static_dir is None else Path(static_dir)
@@ -252,6 +359,7 @@ class WebSocketSink:
         self.max_clients = max_clients
         self.announce = announce
         self.port: int | None = None
+        self._bound_hosts: list[str] = []
         self.bound_address: tuple | None = None  # (host, port) the socket is bound to, after open
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -267,6 +375,10 @@ class WebSocketSink:
         self.rejected_token = 0
         self.rejected_other = 0
         self.closed_bad_input = 0
+        self.rejected_origin = 0
+        self.client_errors = 0
+        self._log_lines = 0
+        self._origins_logged: set = set()
         self.http_served = 0
         self.unsent_at_close = 0
         self.frames_not_finite = 0
@@ -306,12 +418,20 @@ class WebSocketSink:
             self._request_stop()
             self._thread.join(STOP_TIMEOUT_S)
             raise InputError(
-                f"--{self.name} {self.host}:{self._port_requested}: server did not start in time"
+                f"{self.option} {self.host}:{self._port_requested}: server did not start in time"
             )
         if self._start_error is not None:
             self._thread.join(STOP_TIMEOUT_S)
             e = self._start_error
-            raise InputError(f"--{self.name} {self.host}:{self._port_requested}: cannot listen ({e})") from e
+            raise InputError(f"{self.option} {self.host}:{self._port_requested}: cannot listen ({e})") from e
+        exposed = sorted({a for a in self._bound_hosts if not is_loopback_host(a)})
+        if exposed and self.token is None and self.announce is not None:
+            print(
+                f"{self.name}: warning: listening on {', '.join(exposed)} port {self.port} without a "
+                f"token: anyone who can reach this port can read the stream (add --ws-token)",
+                file=self.announce,
+                flush=True,
+            )
         if self.announce is not None:
             where = self.http_url if self.static_dir is not None else self.url
             hint = (
@@ -365,6 +485,8 @@ class WebSocketSink:
             "rejected_token": self.rejected_token,
             "rejected_other": self.rejected_other,
             "closed_bad_input": self.closed_bad_input,
+            "rejected_origin": self.rejected_origin,
+            "client_errors": self.client_errors,
             "http_served": self.http_served,
             "unsent_at_close": self.unsent_at_close,
             "frames_not_finite": self.frames_not_finite,
@@ -405,6 +527,9 @@ class WebSocketSink:
                 self._port_requested,
                 compression=None,  # encode once, send the same bytes to every client
                 process_request=self._process_request,
+                process_response=self._process_response,
+                origins=self.origins,
+                logger=_OneLineLog(logging.getLogger("websockets.server"), {}),
                 max_size=MAX_CLIENT_MESSAGE_BYTES,
                 write_limit=WRITE_LIMIT_BYTES,
                 close_timeout=CLOSE_TIMEOUT_S,
@@ -416,6 +541,7 @@ class WebSocketSink:
             self._ready.set()
             return
         self.bound_address = tuple(server.sockets[0].getsockname()[:2])
+        self._bound_hosts = [s.getsockname()[0] for s in server.sockets]
         self.port = self.bound_address[1]
         self._ready.set()
         try:
@@ -469,6 +595,34 @@ class WebSocketSink:
         connection.speechact_format = fmt
         return None
 
+    def _process_response(self, connection: ServerConnection, request: Request, response: Response):
+        # websockets' origin check answers 403 before our handler exists: count and log it here.
+        if response.status_code == 403:
+            self.rejected_origin += 1
+            origin = request.headers.get("Origin")
+            if origin not in self._origins_logged and len(self._origins_logged) < MAX_CLIENT_LOG_LINES:
+                self._origins_logged.add(origin)
+                named = origin if origin and _ORIGIN_RE.fullmatch(origin.lower()) else "ORIGIN"
+                self._log(
+                    f"refused a connection from origin {_short(origin)} (HTTP 403); "
+                    f"--ws-allow-origin {named} would accept it"
+                )
+        return None
+
+    def _log(self, line: str) -> None:
+        """One line on the log stream, until MAX_CLIENT_LOG_LINES; then one line saying so."""
+        if self.announce is None:
+            return
+        self._log_lines += 1
+        if self._log_lines <= MAX_CLIENT_LOG_LINES:
+            print(f"{self.name}: {line}", file=self.announce, flush=True)
+        elif self._log_lines == MAX_CLIENT_LOG_LINES + 1:
+            print(
+                f"{self.name}: further client problems are only counted in the stats",
+                file=self.announce,
+                flush=True,
+            )
+
     def _static_response(self, connection: ServerConnection, path: str) -> Response:
         f = self._static.get(path)
         if f is None:
@@ -495,8 +649,12 @@ class WebSocketSink:
         sock = ws.transport.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF_BYTES)
+        peer = ws.remote_address
         client = _Client(
-            ws=ws, fmt=getattr(ws, "speechact_format", "json"), queue=asyncio.Queue(self.client_queue_frames)
+            ws=ws,
+            peer="?" if not peer else f"{peer[0]}:{peer[1]}",
+            fmt=getattr(ws, "speechact_format", "json"),
+            queue=asyncio.Queue(self.client_queue_frames),
         )
         # Join the fan-out before the hello goes out: every frame written after the client has
         # seen the hello reaches it. Frames queued meanwhile wait for the sender, after the hello.
@@ -507,14 +665,22 @@ class WebSocketSink:
             client.sender = asyncio.create_task(self._send_loop(client))
             async for message in ws:
                 try:
-                    reply = self._on_client_message(client, message)
+                    client.fmt = parse_client_message(message)
                 except _BadInput as e:
                     self.closed_bad_input += 1
+                    self._log(f"dropped client {client.peer}: {e.reason} (close code {e.code})")
                     await ws.close(e.code, e.reason)
                     break
-                await ws.send(reply)
-        except ConnectionClosed:
-            pass
+                await ws.send(json.dumps({"type": "format", "format": client.fmt}))
+        except ConnectionClosed as e:
+            if e.sent is not None and e.sent.code == 1009:  # websockets' max_size check
+                self.closed_bad_input += 1
+                too_big = f"message over {MAX_CLIENT_MESSAGE_BYTES} bytes"
+                self._log(f"dropped client {client.peer}: {too_big} (close code 1009)")
+        except Exception as e:  # a bug or the unforeseen: drop this client, keep serving the others
+            self.client_errors += 1
+            self._log(f"dropped client {client.peer}: {type(e).__name__}: {str(e)[:200]}")
+            await ws.close(1011, "internal error")
         finally:
             self._clients.discard(client)
             if client.sender is not None:
@@ -522,24 +688,6 @@ class WebSocketSink:
                 await asyncio.gather(client.sender, return_exceptions=True)
             self._sent_gone += client.sent
             self._dropped_gone += client.dropped
-
-    def _on_client_message(self, client: _Client, message) -> str:
-        if isinstance(message, bytes):
-            raise _BadInput(1003, "binary messages are not accepted; send JSON text")
-        try:
-            req = json.loads(message)
-        except ValueError:
-            raise _BadInput(
-                1008, 'not JSON; expected {"type": "format", "format": "json"|"binary"}'
-            ) from None
-        if not isinstance(req, dict) or req.get("type") != "format":
-            kind = req.get("type") if isinstance(req, dict) else type(req).__name__
-            raise _BadInput(1008, f"unknown request {str(kind)[:40]!r}; the only request is type 'format'")
-        fmt = req.get("format")
-        if fmt not in FORMATS:
-            raise _BadInput(1008, f"format {str(fmt)[:40]!r}: expected json or binary")
-        client.fmt = fmt
-        return json.dumps({"type": "format", "format": fmt})
 
     async def _send_loop(self, client: _Client) -> None:
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 
@@ -42,3 +43,16 @@ def test_demo_without_a_bundled_model_or_with_a_bad_one_says_so(tmp_path):
     )
     assert p.returncode == 2
     assert "model.json" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_demo_port_in_use_names_the_port_option(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cmd = [sys.executable, "-m", "speechact.driver.cli", "demo", "--port", str(port), "--seconds", "1"]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert p.returncode == 2, p.stderr[-2000:]
+    err = [ln for ln in p.stderr.splitlines() if "error" in ln]
+    assert len(err) == 1 and f"--port 127.0.0.1:{port}: cannot listen" in err[0], p.stderr
+    assert "--viewer" not in p.stderr and "Traceback" not in p.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import io
 import json
 import re
 import selectors
@@ -393,3 +394,165 @@ def test_fast_replay_through_run_stream(frames):
     assert ws_stats["unsent_at_close"] == 0  # the last frames were flushed before closing
     assert len(got) + ws_stats["frames_dropped"] == 300
     assert got == sorted(got)
+
+
+def _bad_client_lines(log: io.StringIO) -> list[str]:
+    return [ln for ln in log.getvalue().splitlines() if "dropped client" in ln]
+
+
+@pytest.mark.parametrize(
+    "message",
+    [
+        "[" * 4000,  # under max_size, nested far deeper than the JSON parser's recursion limit
+        '{"type": ' + "[" * 990 + "]" * 990 + "}",  # parses; a repr of it could recurse again
+        '{"type": "format", "format": ' + "{" * 2000 + "}",
+    ],
+    ids=["deep-array", "deep-type-value", "deep-format-value"],
+)
+def test_deeply_nested_json_drops_that_client_in_one_line_without_traceback(frames, caplog, message):
+    log = io.StringIO()
+    s = WebSocketSink(port=0, announce=log)
+    s.open()
+    try:
+        with connect(s.url, open_timeout=TIMEOUT_S) as good, connect(s.url, open_timeout=TIMEOUT_S) as bad:
+            good.recv(timeout=TIMEOUT_S)
+            bad.recv(timeout=TIMEOUT_S)
+            bad.send(message)
+            with pytest.raises(ConnectionClosed):
+                bad.recv(timeout=TIMEOUT_S)
+            assert bad.close_code == 1008
+            s.write(frames[0])
+            check_json_frame(json.loads(good.recv(timeout=TIMEOUT_S)), frames[0])
+    finally:
+        s.close()
+    lines = _bad_client_lines(log)
+    assert len(lines) == 1 and "127.0.0.1:" in lines[0] and "close code 1008" in lines[0], log.getvalue()
+    assert "Traceback" not in log.getvalue()
+    assert not [r for r in caplog.records if r.exc_info or r.levelno >= 40], caplog.text
+    assert s.stats()["closed_bad_input"] == 1 and s.stats()["client_errors"] == 0
+
+
+def test_oversized_message_is_logged_once(sink):
+    log = io.StringIO()
+    sink.announce = log
+    with connect(sink.url, open_timeout=TIMEOUT_S) as bad:
+        bad.recv(timeout=TIMEOUT_S)
+        bad.send("x" * 5000)
+        with pytest.raises(ConnectionClosed):
+            bad.recv(timeout=TIMEOUT_S)
+        assert bad.close_code == 1009
+    deadline = time.monotonic() + TIMEOUT_S
+    while not _bad_client_lines(log) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    lines = _bad_client_lines(log)
+    assert len(lines) == 1 and "over 4096 bytes" in lines[0], log.getvalue()
+
+
+def test_log_lines_about_bad_clients_are_capped(sink):
+    from speechact.driver.sinks.ws import MAX_CLIENT_LOG_LINES
+
+    log = io.StringIO()
+    sink.announce = log
+    for _ in range(MAX_CLIENT_LOG_LINES + 5):
+        with connect(sink.url, open_timeout=TIMEOUT_S) as bad:
+            bad.recv(timeout=TIMEOUT_S)
+            bad.send("nope")
+            with pytest.raises(ConnectionClosed):
+                bad.recv(timeout=TIMEOUT_S)
+    lines = log.getvalue().splitlines()
+    assert len(lines) == MAX_CLIENT_LOG_LINES + 1 and "only counted" in lines[-1]
+    assert sink.stats()["closed_bad_input"] == MAX_CLIENT_LOG_LINES + 5
+
+
+LOOPBACK_ORIGINS = [
+    None,
+    "http://localhost",
+    "http://localhost:3000",
+    "https://localhost:8443",
+    "http://127.0.0.1:8080",
+    "http://[::1]:5173",
+]
+FOREIGN_ORIGINS = [
+    "https://evil.example",
+    "http://localhost.evil.example",
+    "http://127.0.0.1.evil.example:8080",
+    "http://192.168.1.20:8080",
+    "null",
+    "file://",
+]
+
+
+def _hello_or_status(url: str, origin: str | None) -> int:
+    """101 if the server accepted the upgrade (hello received), else the HTTP status it answered."""
+    try:
+        with connect(url, origin=origin, open_timeout=TIMEOUT_S) as ws:
+            assert json.loads(ws.recv(timeout=TIMEOUT_S))["type"] == "hello"
+            return 101
+    except InvalidStatus as e:
+        return e.response.status_code
+
+
+def test_browser_origins_loopback_only_by_default(sink):
+    log = io.StringIO()
+    sink.announce = log
+    for origin in LOOPBACK_ORIGINS:
+        assert _hello_or_status(sink.url, origin) == 101, origin
+    for origin in FOREIGN_ORIGINS:
+        assert _hello_or_status(sink.url, origin) == 403, origin
+    assert _hello_or_status(sink.url, "https://evil.example") == 403  # again: counted, not logged
+    assert sink.stats()["rejected_origin"] == len(FOREIGN_ORIGINS) + 1
+    lines = log.getvalue().splitlines()
+    assert len(lines) == len(FOREIGN_ORIGINS), lines
+    assert "'https://evil.example' (HTTP 403); --ws-allow-origin https://evil.example" in lines[0]
+
+
+def test_allowed_origins_widen_the_check():
+    s = WebSocketSink(port=0, announce=None, allowed_origins=["https://App.Example:8443/", "null"])
+    s.open()
+    try:
+        assert _hello_or_status(s.url, "https://app.example:8443") == 101
+        assert _hello_or_status(s.url, "null") == 101
+        assert _hello_or_status(s.url, "http://localhost:1234") == 101  # loopback still allowed
+        assert _hello_or_status(s.url, "https://app.example") == 403  # another port is another origin
+        assert _hello_or_status(s.url, "https://evil.example") == 403
+    finally:
+        s.close()
+    s = WebSocketSink(port=0, announce=None, allowed_origins=["*"])
+    s.open()
+    try:
+        for origin in FOREIGN_ORIGINS:
+            assert _hello_or_status(s.url, origin) == 101, origin
+    finally:
+        s.close()
+
+
+def test_allow_origin_option_is_checked_and_repeatable():
+    p = argparse.ArgumentParser()
+    avatar.add_arguments(p)
+    args = ["--ws", "0", "--viewer", "0", "--ws-allow-origin", "https://a.example"]
+    ws, viewer = avatar.from_args(p.parse_args(args + ["--ws-allow-origin", "http://b.example:81"]))
+    for s in (ws, viewer):
+        assert s.origins[2:] == ["https://a.example", "http://b.example:81"]
+    (s,) = avatar.from_args(p.parse_args(["--ws", "0", "--ws-allow-origin", "*"]))
+    assert s.origins is None
+    for bad in ("evil.example", "https://a.example/path", "https://", ""):
+        with pytest.raises(InputError, match=r"--ws-allow-origin .*expected SCHEME://HOST\[:PORT\]"):
+            avatar.from_args(p.parse_args(["--ws", "0", "--ws-allow-origin", bad]))
+
+
+def test_warns_when_listening_beyond_loopback_without_a_token():
+    for host, token, warned in (("0.0.0.0", None, True), ("0.0.0.0", "t", False), ("127.0.0.1", None, False)):
+        log = io.StringIO()
+        s = WebSocketSink(host, 0, token=token, announce=log)
+        s.open()
+        s.close()
+        warning = [ln for ln in log.getvalue().splitlines() if "warning" in ln]
+        assert bool(warning) == warned, (host, token, log.getvalue())
+        if warned:
+            assert "0.0.0.0" in warning[0] and "without a token" in warning[0] and "--ws-token" in warning[0]
+
+
+def test_port_in_use_names_the_given_option(sink):
+    other = WebSocketSink(port=sink.port, announce=None, name="viewer", option="--port")
+    with pytest.raises(InputError, match=rf"^--port 127\.0\.0\.1:{sink.port}: cannot listen"):
+        other.open()
