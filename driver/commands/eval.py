@@ -160,11 +160,30 @@ def _run_clip(args, body, face):
     )
 
 
+# BeatAlign's onset detection is librosa's; it comes with the `eval` extra, not the base install.
+EVAL_EXTRA_HINT = (
+    "speechact eval needs librosa (the 'eval' extra): in the speechact checkout run "
+    "pip install '.[eval]' (with the quick start's venv: .venv/bin/pip install '.[eval]')"
+)
+
+
+def _check_eval_extra() -> None:
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec("librosa") is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        raise InputError(EVAL_EXTRA_HINT)
+
+
 def run(args) -> int:
     from speechact.model import evaluate
     from speechact.model.fileio import atomic_write_json
 
     mode = _check_args(args)
+    _check_eval_extra()
     body, face = _load_models(args)
     if mode == "dataset":
         report, plot = evaluate.evaluate_dataset(

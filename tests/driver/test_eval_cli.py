@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 
@@ -101,3 +102,19 @@ def test_eval_model_mode_checks_inputs_then_needs_the_runtime(tmp_path, capsys, 
     monkeypatch.setattr(evaluate, "RUNTIME_MODULE", "speechact.model.no_such_runtime")
     rc = main(["eval", "--model", str(tmp_path / "model"), "--data", str(data), "--clip-s", "1"])
     _one_line_error(capsys, rc, 3, "not built yet", "no_such_runtime")
+
+
+class _BlockLibrosa:
+    def find_spec(self, name, path=None, target=None):
+        if name == "librosa" or name.startswith("librosa."):
+            raise ImportError(f"librosa is blocked in this test ({name})")
+        return None
+
+
+def test_eval_without_the_eval_extra_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "meta_path", [_BlockLibrosa(), *sys.meta_path])
+    for name in [m for m in sys.modules if m == "librosa" or m.startswith("librosa.")]:
+        monkeypatch.delitem(sys.modules, name)
+    rc = main(["eval", "--pred", NPZ1, "--audio", WAV1, "--out", str(tmp_path / "r.json")])
+    _one_line_error(capsys, rc, 2, "librosa", "'eval' extra", "pip install '.[eval]'")
+    assert not (tmp_path / "r.json").exists()
