@@ -21,6 +21,8 @@ class MotionFrame:
     index: frame number since the stream started.
     origin_s: ``time.monotonic()`` when the last audio sample this frame depends on reached
         the process (None for replayed recordings); latency = sink time - origin_s.
+    speech_prob: the voice-activity detector's speaking probability for this frame's audio, in
+        [0, 1] (``speechact.model.vad.VadStream``); None when no detector ran.
     """
 
     t_s: float
@@ -30,6 +32,7 @@ class MotionFrame:
     joints: np.ndarray | None = None
     index: int = 0
     origin_s: float | None = None
+    speech_prob: float | None = None
 
     def __post_init__(self) -> None:
         if np.shape(self.poses) != (layout.POSE_DIM,):
@@ -44,6 +47,8 @@ class MotionFrame:
             raise ValueError(
                 f"MotionFrame.joints must be ({layout.NUM_JOINTS}, 3), got {np.shape(self.joints)}"
             )
+        if self.speech_prob is not None and not 0.0 <= self.speech_prob <= 1.0:
+            raise ValueError(f"MotionFrame.speech_prob must be in [0, 1] or None, got {self.speech_prob!r}")
 
     @property
     def jaw(self) -> np.ndarray:

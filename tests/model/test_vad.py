@@ -1,0 +1,189 @@
+"""Voice activity per motion frame: framing by hand, chunk invariance, the real detector on real
+speech and room noise, and the MotionFrame field."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from speechact.model import evaluate, features, vad
+from speechact.model.body import layout
+from speechact.model.data.motion import load_wav_16k
+from speechact.model.errors import InputError
+from speechact.model.frame import MotionFrame
+from tests.conftest import DATA, TAKE1
+from tests.fakes.no_torch import BLOCK_TORCH
+
+SR = vad.SAMPLE_RATE_HZ
+
+
+class CountingBackend:
+    """Gives window k the probability (k mod 10) / 10: lets a test check the framing by hand."""
+
+    window_samples = 512
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.k = 0
+        self.seen: list[np.ndarray] = []
+
+    def process(self, window: np.ndarray) -> float:
+        self.seen.append(np.array(window))
+        p = (self.k % 10) / 10.0
+        self.k += 1
+        return p
+
+
+@pytest.fixture(scope="module")
+def backend():
+    return vad.SileroOnnxBackend()
+
+
+@pytest.fixture(scope="module")
+def speech():
+    return load_wav_16k(TAKE1.with_suffix(".wav"))
+
+
+def test_frame_window_weights_by_hand():
+    # frame 0 is samples [0, 533.33): window 0 [0, 512) covers 512 of them, window 1 the other 21.33
+    first, w = vad.frame_window_weights(0, 512)
+    assert first == 0
+    np.testing.assert_allclose(w, [512 / (16000 / 30), (16000 / 30 - 512) / (16000 / 30)])
+    # frame 1 is [533.33, 1066.67): window 1 [512, 1024) gives 490.67, window 2 [1024, 1536) 42.67
+    first, w = vad.frame_window_weights(1, 512)
+    assert first == 1
+    np.testing.assert_allclose(w * 16000 / 30, [1024 - 1600 / 3, 3200 / 3 - 1024])
+    for n in range(200):
+        _, w = vad.frame_window_weights(n, 512)
+        assert w.sum() == pytest.approx(1.0) and (w > 0).all() and 2 <= w.size <= 3
+
+
+def test_frames_are_the_overlap_weighted_window_probabilities():
+    x = np.zeros(SR, np.float32)  # 1 s: 31 whole windows, 30 frames
+    b = CountingBackend()
+    probs = vad.speech_probabilities(x, b)
+    assert probs.shape == (30,)
+    # frame 0: 0.96 * 0.0 + 0.04 * 0.1; frame 1: 0.92 * 0.1 + 0.08 * 0.2
+    assert probs[0] == pytest.approx(0.04 * 0.1, abs=1e-6)
+    assert probs[1] == pytest.approx(
+        (1024 - 1600 / 3) / (1600 / 3) * 0.1 + (3200 / 3 - 1024) / (1600 / 3) * 0.2
+    )
+    assert len(b.seen) == vad.windows_needed(30, 512) == 32  # frame 29 ends at 16000: window 31 (padded)
+
+
+def test_vad_is_never_later_than_the_mfcc():
+    # a frame's speaking probability is ready no later than its MFCC frame: no added latency
+    for n_samples in range(0, 200_000, 97):
+        assert vad.frames_complete(n_samples) >= features.frames_complete(n_samples)
+        assert vad.frames_complete(n_samples) <= features.num_frames(n_samples)
+
+
+def test_flush_pads_with_silence_and_returns_every_frame():
+    b = CountingBackend()
+    s = vad.VadStream(b)
+    x = np.full(10_000, 0.25, np.float32)  # 18 frames; 19 windows scored, the last one padded
+    got = np.concatenate([s.feed(x), s.flush()])
+    assert got.shape == (features.num_frames(10_000),) == (18,)
+    assert len(b.seen) == 19
+    np.testing.assert_array_equal(b.seen[-1][: 10_000 - 18 * 512], 0.25)
+    np.testing.assert_array_equal(b.seen[-1][10_000 - 18 * 512 :], 0.0)
+    with pytest.raises(RuntimeError, match="reset"):
+        s.feed(x)
+    s.reset()
+    assert s.frames_emitted == 0 and s.feed(x).shape[0] == vad.frames_complete(10_000)
+
+
+@settings(max_examples=20, deadline=None)
+@given(cuts=st.lists(st.integers(min_value=0, max_value=24_000), max_size=12))
+def test_any_chunking_gives_the_offline_probabilities(backend, speech, cuts):
+    x = speech[16_000:40_000]  # 1.5 s of real speech
+    offline = vad.speech_probabilities(x, backend)
+    s = vad.VadStream(backend)
+    bounds = [0, *sorted(cuts), x.shape[0]]
+    parts = [s.feed(x[a:b]) for a, b in zip(bounds, bounds[1:])]
+    parts.append(s.flush())
+    np.testing.assert_array_equal(np.concatenate(parts), offline)
+
+
+def test_reset_forgets_the_detector_state(backend, speech):
+    s = vad.VadStream(backend)
+    a = s.feed(speech[:20_000])
+    s.reset()
+    np.testing.assert_array_equal(s.feed(speech[:20_000]), a)
+
+
+def test_bad_input_is_a_one_line_input_error(backend):
+    s = vad.VadStream(backend)
+    with pytest.raises(InputError, match="1-D"):
+        s.feed(np.zeros((10, 2), np.float32))
+    with pytest.raises(InputError, match="float"):
+        s.feed(np.zeros(10, np.int16))
+    x = np.zeros(1000, np.float32)
+    x[700] = np.nan
+    with pytest.raises(InputError, match="sample 700"):
+        s.feed(x)
+    with pytest.raises(InputError, match="not found"):
+        vad.SileroOnnxBackend(DATA / "no_such_model.onnx")
+
+
+def _word_frames(path) -> tuple[np.ndarray, np.ndarray]:
+    """(inside words, outside words) frame masks from the word timings, 0.1 s from any edge."""
+    rows = [ln.split("\t") for ln in path.read_text().splitlines()[1:]]
+    t = (np.arange(300) + 0.5) / 30
+    inside = np.zeros(300, bool)
+    near = np.zeros(300, bool)
+    for a, b, _ in rows:
+        a, b = float(a), float(b)
+        inside |= (t >= a) & (t < b)
+        near |= np.abs(t - a) < 0.1
+        near |= np.abs(t - b) < 0.1
+    return inside & ~near, ~inside & ~near
+
+
+def test_real_detector_finds_the_words_of_real_speech(backend, speech):
+    p = vad.speech_probabilities(speech, backend)
+    words, pauses = _word_frames(DATA / "2_scott_0_1_1_f300-600.words.tsv")
+    assert (p[words] >= vad.SPEECH_THRESHOLD).mean() > 0.95
+    assert p[pauses].mean() < 0.5  # the two pauses longer than 0.2 s (0.66 s, 0.24 s)
+
+
+@pytest.mark.parametrize("name", [n for n, _ in evaluate.NOISE_STRETCHES])
+def test_real_detector_ignores_room_noise(backend, name):
+    x = evaluate.noise_stretch(name, 4 * SR, seed=3)
+    p = vad.speech_probabilities(x, backend)
+    assert (p >= vad.SPEECH_THRESHOLD).mean() < 0.02, name
+
+
+def test_real_detector_still_hears_speech_in_room_noise(backend, speech):
+    noisy = speech + evaluate.pink_noise(speech.shape[0], -50.0, seed=1) + evaluate.mains_hum(speech.shape[0])
+    p = vad.speech_probabilities(noisy, backend)
+    words, _ = _word_frames(DATA / "2_scott_0_1_1_f300-600.words.tsv")
+    assert (p[words] >= vad.SPEECH_THRESHOLD).mean() > 0.95
+
+
+def test_motion_frame_carries_an_optional_speaking_probability():
+    z = dict(poses=np.zeros(layout.POSE_DIM), trans=np.zeros(3), expressions=np.zeros(layout.EXPRESSION_DIM))
+    assert MotionFrame(0.0, **z).speech_prob is None
+    assert MotionFrame(0.0, **z, speech_prob=0.75).speech_prob == 0.75
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="speech_prob"):
+            MotionFrame(0.0, **z, speech_prob=bad)
+
+
+def test_vad_runs_without_torch():
+    code = BLOCK_TORCH + (
+        "import numpy as np\n"
+        "from speechact.model import vad\n"
+        "p = vad.speech_probabilities(np.zeros(16000, np.float32))\n"
+        "assert p.shape == (30,) and (p < 0.5).all()\n"
+        "assert not [m for m in sys.modules if m == 'torch' or m.startswith('torch.')]\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
