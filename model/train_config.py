@@ -16,7 +16,8 @@ from other keys or from the data are not written there: ``vqvae.num_points`` / `
 (= ``points.num_surface`` + 52 keypoints), the translator's ``num_codes`` / ``w_m`` /
 ``mfcc_dim`` and both ``num_speakers`` (from the data's speakers).
 
-YAML is read with ``safe_load``; unknown keys and values of the wrong type raise ``InputError``
+YAML is read with ``speechact.model.strict_yaml`` (no key twice, no octal numbers, bounded
+aliases and size); unknown keys and values of the wrong type raise ``InputError``
 naming the file, the key and the allowed names.
 """
 
@@ -27,13 +28,12 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from speechact.model.body.models import KEYPOINT_JOINTS
 from speechact.model.errors import InputError
 from speechact.model.face import FaceConfig
 from speechact.model.features import MfccConfig
 from speechact.model.gp import GPConfig
+from speechact.model.strict_yaml import load_yaml_file
 from speechact.model.translator import TranslatorConfig
 from speechact.model.vqvae import VQVAEConfig
 
@@ -302,13 +302,8 @@ def _train_dict(t: StageTrain) -> dict:
 
 
 def _read_yaml(path: Path) -> Any:
-    try:
-        with open(path) as f:
-            return yaml.safe_load(f)
-    except OSError as e:
-        raise InputError(f"{path}: cannot read config ({e.strerror})") from e
-    except yaml.YAMLError as e:
-        raise InputError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from e
+    # The strict loader: no key twice, no octal or base-60 numbers, aliases and size bounded.
+    return load_yaml_file(path, what="config")
 
 
 def resolve_config_path(spec: str | Path, kind: str, relative_to: Path | None = None) -> Path:

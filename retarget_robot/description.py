@@ -32,13 +32,13 @@ Joint ``source`` forms (see ``retarget_robot.retarget`` for the frames):
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-import yaml
-
 from speechact.model.body import layout
 from speechact.model.errors import InputError
+from speechact.model.strict_yaml import load_yaml_file
 from speechact.retarget_robot.actuators import (
     ACTUATOR_MODELS,
     MIT_REPLY_FORMATS,
@@ -57,11 +57,33 @@ def _allowed(cls) -> list[str]:
     return [f.name for f in fields(cls) if f.init]
 
 
-def _finite(where: str, key: str, value, *, positive: bool = False, nonneg: bool = False) -> float:
+def _shown(value) -> str:
+    """A wrong value as the user wrote it, short: ``the string '4.0'``, ``true (a boolean)``."""
+    if isinstance(value, bool):
+        return f"{str(value).lower()} (a boolean)"
+    if isinstance(value, str):
+        return f"the string {value[:40]!r}" + (" (a number in quotes?)" if _looks_numeric(value) else "")
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _looks_numeric(text: str) -> bool:
     try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: key {key!r} must be a number, got {value!r}") from None
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _is_number(value) -> bool:
+    """A real number and nothing else: no bool (YAML ``true``/``yes``), no string such as "4.0"."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _finite(where: str, key: str, value, *, positive: bool = False, nonneg: bool = False) -> float:
+    if not _is_number(value):
+        raise InputError(f"{where}: key {key!r} must be a number, got {_shown(value)}")
+    v = float(value)
     if not math.isfinite(v):
         raise InputError(f"{where}: key {key!r} must be finite, got {value!r}")
     if positive and not v > 0:
@@ -193,6 +215,10 @@ class BusConfig:
 
     def __post_init__(self) -> None:
         w = f"bus {self.name!r}"
+        for key in ("port", "interface"):
+            v = getattr(self, key)
+            if v is not None and not isinstance(v, str):
+                raise InputError(f"{w}: key {key!r} must be a string, got {_shown(v)}")
         if self.kind not in BUS_KINDS:
             raise InputError(f"{w}: key 'kind' must be one of {list(BUS_KINDS)}, got {self.kind!r}")
         hz = _finite(w, "control_hz", self.control_hz, positive=True)
@@ -247,7 +273,7 @@ class SafetyConfig:
     def __post_init__(self) -> None:
         w = "safety"
         for key in ("watchdog_ms", "startup_ramp_s", "shutdown_timeout_s", "neutral_tolerance_rad"):
-            _finite(w, key, getattr(self, key), positive=True)
+            object.__setattr__(self, key, _finite(w, key, getattr(self, key), positive=True))
         f = _finite(w, "ease_speed_fraction", self.ease_speed_fraction, positive=True)
         if f > 1:
             raise InputError(f"{w}: key 'ease_speed_fraction' must be in (0, 1], got {f}")
@@ -277,11 +303,12 @@ class JointConfig:
     def __post_init__(self) -> None:
         w = f"joint {self.name!r}"
         for key in ("min_rad", "max_rad", "neutral_rad", "offset_rad", "scale"):
-            _finite(w, key, getattr(self, key))
-        _finite(w, "max_velocity_rad_s", self.max_velocity_rad_s, positive=True)
-        _finite(w, "max_acceleration_rad_s2", self.max_acceleration_rad_s2, positive=True)
-        if self.sign not in (1, -1):
-            raise InputError(f"{w}: key 'sign' must be 1 or -1, got {self.sign!r}")
+            object.__setattr__(self, key, _finite(w, key, getattr(self, key)))
+        for key in ("max_velocity_rad_s", "max_acceleration_rad_s2"):
+            object.__setattr__(self, key, _finite(w, key, getattr(self, key), positive=True))
+        if not _is_number(self.sign) or self.sign not in (1, -1):
+            raise InputError(f"{w}: key 'sign' must be 1 or -1, got {_shown(self.sign)}")
+        object.__setattr__(self, "sign", float(self.sign))
         if self.scale == 0:
             raise InputError(f"{w}: key 'scale' must not be 0")
         if not self.min_rad < self.max_rad:
@@ -303,6 +330,7 @@ class JointConfig:
                 if v is None:
                     raise InputError(f"{w}: key {key!r} is required for MIT-mode model {self.model.name!r}")
                 v = _finite(w, key, v, nonneg=True)
+                object.__setattr__(self, key, v)
                 if v > top:
                     raise InputError(f"{w}: key {key!r} = {v} exceeds {self.model.name} range [0, {top}]")
             if not 1 <= self.id <= 0x7FF:
@@ -437,17 +465,37 @@ def _check_keys(where: str, raw: dict, allowed) -> None:
             raise InputError(f"{where}: unknown key {k!r}; allowed: {sorted(allowed)}")
 
 
+def _typed(where: str, cls, raw: dict) -> dict:
+    """The keys of ``raw`` (other than ``kind``) checked against ``cls``'s field types, strictly."""
+    types = {f.name: str(f.type) for f in fields(cls)}
+    out = {}
+    for k, v in raw.items():
+        if k == "kind":
+            continue
+        t = types[k]
+        if t == "int":
+            v = _as_int(where, k, v)
+        elif t == "float":
+            v = _finite(where, k, v)
+        elif t == "str" and not isinstance(v, str):
+            raise InputError(f"{where}: key {k!r} must be a string, got {_shown(v)}")
+        out[k] = v
+    return out
+
+
 def _build_model(name: str, raw: dict) -> DynamixelModel | MitModel:
     w = f"models: {name!r}"
+    if not isinstance(raw, dict):
+        raise InputError(f"{w}: expected a mapping, got {_shown(raw)}")
     kind = raw.get("kind")
     if kind == "dynamixel":
         _check_keys(w, raw, ["kind", *(k for k in _allowed(DynamixelModel) if k not in ("name", "kind"))])
         if "model_number" not in raw:
             raise InputError(f"{w}: key 'model_number' is required for a Dynamixel model")
-        return DynamixelModel(name=name, **{k: v for k, v in raw.items() if k != "kind"})
+        return DynamixelModel(name=name, **_typed(w, DynamixelModel, raw))
     if kind == "mit":
         _check_keys(w, raw, ["kind", *(k for k in _allowed(MitModel) if k not in ("name", "kind"))])
-        m = MitModel(name=name, **{k: v for k, v in raw.items() if k != "kind"})
+        m = MitModel(name=name, **_typed(w, MitModel, raw))
         if m.reply not in MIT_REPLY_FORMATS:
             raise InputError(f"{w}: key 'reply' must be one of {sorted(MIT_REPLY_FORMATS)}")
         return m
@@ -489,6 +537,11 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
             if ik in kw:
                 kw[ik] = _as_int(f"bus {bname!r}", ik, kw[ik])
         if "channel" in kw:
+            if isinstance(kw["channel"], bool) or not isinstance(kw["channel"], (str, int)):
+                raise InputError(
+                    f"bus {bname!r}: key 'channel' must be a string or an integer, got "
+                    f"{_shown(kw['channel'])}"
+                )
             kw["channel"] = str(kw["channel"])
         buses.append(BusConfig(name=str(bname), **kw))
 
@@ -520,6 +573,8 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
             if key not in merged:
                 raise InputError(f"{w}: key {key!r} is required (here or under 'defaults')")
         mname = merged["model"]
+        if not isinstance(mname, str):
+            raise InputError(f"{w}: key 'model' must be a model name (a string), got {_shown(mname)}")
         if mname not in models:
             raise InputError(f"{w}: key 'model': unknown model {mname!r}; known: {sorted(models)}")
         merged["model"] = models[mname]
@@ -527,26 +582,28 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         if merged.get("reply_id") is not None:
             merged["reply_id"] = _as_int(w, "reply_id", merged["reply_id"])
         merged["source"] = parse_source(jraw.get("source"), w)
-        merged["bus"] = str(merged["bus"])
+        if not isinstance(merged["bus"], str):
+            raise InputError(f"{w}: key 'bus' must be a bus name (a string), got {_shown(merged['bus'])}")
         joints.append(JointConfig(**merged))
     return Robot(raw["name"], tuple(buses), tuple(joints), safety, path)
 
 
 def _as_int(where: str, key: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise InputError(f"{where}: key {key!r} must be an integer, got {value!r}")
-    return value
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise InputError(f"{where}: key {key!r} must be an integer, got {_shown(value)}")
+    return int(value)
 
 
 def load_robot(path: str | Path) -> Robot:
-    """Read and validate a robot description YAML (``yaml.safe_load``)."""
+    """Read and validate a robot description YAML.
+
+    Read with ``speechact.model.strict_yaml.load_yaml_file``: at most 1 MB of UTF-8, no key
+    twice, no octal (``010``) or base-60 numbers, aliases bounded. Every value is checked
+    strictly (a number in quotes, ``true`` where a number belongs, are errors). Any problem is
+    an ``InputError`` of one line naming the file, the joint (or bus, or section) and the key.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: robot description not found")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise InputError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    raw = load_yaml_file(path, what="robot description")
     if not isinstance(raw, dict):
         raise InputError(f"{path}: expected a mapping at the top level")
     return robot_from_dict(raw, path=path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import time
 
 import pytest
 import yaml
@@ -183,3 +184,145 @@ def test_with_bus_overrides_port():
     r2 = r.with_bus("dxl", port="/dev/ttyACM3", baud=3_000_000)
     assert r2.bus("dxl").port == "/dev/ttyACM3" and r2.bus("dxl").baud == 3_000_000
     assert r.bus("dxl").port == "/dev/ttyUSB0"
+
+
+# -- the file itself: duplicate keys, YAML 1.1 traps, strict types, size and alias caps ---------
+
+NECK = "{name: neck_pan,  id: 1, min_rad: -1.4, max_rad: 1.4,"
+
+
+def _edited(tmp_path, old: str, new: str, name="robot.yaml"):
+    """The shipped Dynamixel example with one piece of its text replaced."""
+    text = example_robot_path("dxl_upper_body").read_text()
+    assert old in text
+    p = tmp_path / name
+    p.write_text(text.replace(old, new, 1))
+    return p
+
+
+def _text_error(path) -> str:
+    with pytest.raises(InputError) as e:
+        load_robot(path)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}: "), msg
+    assert "\n" not in msg
+    return msg
+
+
+def test_duplicate_key_is_refused_not_silently_widened(tmp_path):
+    p = _edited(tmp_path, NECK, "{name: neck_pan,  id: 1, min_rad: -1.4, max_rad: 1.4, max_rad: 2.9,")
+    msg = _text_error(p)
+    assert "key 'max_rad' appears twice in joints[0] (name 'neck_pan')" in msg, msg
+    assert "line 34" in msg
+    p = _edited(tmp_path, "    baud: 1000000\n", "    baud: 1000000\n    baud: 57600\n")
+    assert "key 'baud' appears twice in buses.dxl" in _text_error(p)
+
+
+@pytest.mark.parametrize(
+    "value, words",
+    [
+        ('"4.0"', ["joint 'neck_pan'", "'max_velocity_rad_s'", "must be a number", "the string '4.0'"]),
+        ("true", ["joint 'neck_pan'", "'max_velocity_rad_s'", "true (a boolean)"]),
+        ("[4.0]", ["joint 'neck_pan'", "'max_velocity_rad_s'", "must be a number"]),
+    ],
+)
+def test_velocity_limit_must_be_a_real_number(tmp_path, value, words):
+    p = _edited(tmp_path, NECK, NECK + f" max_velocity_rad_s: {value},")
+    msg = _text_error(p)
+    for w in words:
+        assert w in msg, (w, msg)
+
+
+def test_quoted_min_rad_names_joint_and_key(tmp_path):
+    p = _edited(tmp_path, NECK, '{name: neck_pan,  id: 1, min_rad: "-1.0", max_rad: 1.4,')
+    msg = _text_error(p)
+    assert "joint 'neck_pan': key 'min_rad' must be a number, got the string '-1.0'" in msg, msg
+
+
+@pytest.mark.parametrize(
+    "old, new, words",
+    [
+        ("id: 1,", "id: 010,", ["joints[0] (name 'neck_pan'), key 'id'", "leading zero", "octal (= 8)"]),
+        ("min_rad: -1.4,", "min_rad: -1:30,", ["key 'min_rad'", "base-60"]),
+        ("id: 1,", "id: true,", ["joint 'neck_pan'", "key 'id' must be an integer", "true (a boolean)"]),
+        ("id: 1,", "id: 1.0,", ["joint 'neck_pan'", "key 'id' must be an integer"]),
+        ("id: 1,", "id: 1, sign: true,", ["joint 'neck_pan'", "key 'sign' must be 1 or -1", "boolean"]),
+        ("id: 1,", "id: 1, sign: yes,", ["joint 'neck_pan'", "key 'sign'"]),
+        ("id: 1,", 'id: 1, sign: "-1",', ["joint 'neck_pan'", "key 'sign'", "string"]),
+        ("id: 1,", "id: 1, model: [XM430-W350],", ["joint 'neck_pan'", "key 'model'", "a string"]),
+        ("watchdog_ms: 300 ", 'watchdog_ms: "300" ', ["safety", "'watchdog_ms'", "the string '300'"]),
+        ("control_hz: 100", "control_hz: on", ["bus 'dxl'", "'control_hz'", "boolean"]),
+        ("port: /dev/ttyUSB0", "port: 0", ["bus 'dxl'", "'port' must be a string"]),
+    ],
+)
+def test_yaml_traps_and_wrong_types(tmp_path, old, new, words):
+    msg = _text_error(_edited(tmp_path, old, new))
+    for w in words:
+        assert w in msg, (w, msg)
+
+
+def test_integer_and_hex_values_still_load(tmp_path):
+    # 0x10 is explicit hexadecimal (not a trap); an integer where a float is meant is fine.
+    r = load_robot(_edited(tmp_path, NECK, "{name: neck_pan,  id: 0x10, min_rad: -1, max_rad: 1,"))
+    j = r.joint("neck_pan")
+    assert j.id == 16 and j.min_rad == -1.0 and isinstance(j.min_rad, float)
+
+
+def test_custom_model_values_are_typed(tmp_path):
+    raw = _raw("can_mit_arms")
+    raw["models"] = {"MY-AK": {"kind": "mit", "p_max_rad": "95.5"}}
+    raw["defaults"]["model"] = "MY-AK"
+    msg = _error(tmp_path, raw)
+    assert "models: 'MY-AK'" in msg and "'p_max_rad'" in msg and "the string '95.5'" in msg
+
+
+def test_not_utf8_is_one_line(tmp_path):
+    p = tmp_path / "robot.yaml"
+    p.write_bytes(example_robot_path("dxl_upper_body").read_bytes().replace(b"neck_pan", b"neck_p\xe4n", 1))
+    msg = _text_error(p)
+    assert "not UTF-8" in msg and "0xe4" in msg and "line 34" in msg
+
+
+def test_billion_laughs_is_refused_quickly(tmp_path):
+    lines = ["l0: &l0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    lines += [f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]" for i in range(1, 10)]
+    p = tmp_path / "robot.yaml"
+    p.write_text("\n".join(lines) + "\nname: *l9\n")
+    assert p.stat().st_size < 1200
+    t0 = time.perf_counter()
+    msg = _text_error(p)
+    assert time.perf_counter() - t0 < 1.0
+    assert "expands to more than 100000 values" in msg
+
+
+def test_recursive_alias_and_deep_nesting(tmp_path):
+    p = tmp_path / "robot.yaml"
+    p.write_text("name: &a [*a]\n")
+    assert "recursive" in _text_error(p)
+    p.write_text("name: " + "[" * 200_000)
+    t0 = time.perf_counter()
+    assert "nested more than 64 levels" in _text_error(p)
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_anchors_within_the_caps_are_allowed(tmp_path):
+    raw_text = example_robot_path("dxl_upper_body").read_text()
+    text = raw_text.replace(
+        "source: {rotation: [Neck, Head], order: YXZ, axis: Y}",
+        "source: &neck {rotation: [Neck, Head], order: YXZ, axis: Y}",
+        1,
+    )
+    p = tmp_path / "robot.yaml"
+    p.write_text(text)
+    assert load_robot(p).joint("neck_pan").source.joints == ("Neck", "Head")
+
+
+def test_file_size_is_capped_before_parsing(tmp_path):
+    p = tmp_path / "robot.yaml"
+    with open(p, "w") as f:
+        f.write("name: big\n")
+        f.write("# padding\n" * 5_000_000)  # 50 MB of comments
+    t0 = time.perf_counter()
+    msg = _text_error(p)
+    assert time.perf_counter() - t0 < 0.5
+    assert "at most 1000000 (1 MB) are read" in msg
