@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -49,15 +48,6 @@ from speechact.model.fileio import atomic_path, atomic_write_json
 FORMAT = "speechact-checkpoint"
 FORMAT_VERSION = 1
 STAGES = ("vqvae", "translator", "face")
-
-
-def _umask_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-_FILE_MODE = _umask_mode()
 
 
 def state_of(module: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -130,11 +120,9 @@ def save_checkpoint(
         "ddp": _jsonable(ddp or {"world_size": 1, "param_sha256": []}),
     }
     with atomic_path(path) as tmp:
-        torch.save(blob, tmp)
-        os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600; a checkpoint is a normal file to share
+        torch.save(blob, tmp)  # atomic_path gives it the umask's mode (mkstemp made it 0600)
     side = {k: blob[k] for k in ("format", "format_version", "stage", "config", "step", "metrics", "ddp")}
     atomic_write_json(path.with_suffix(".json"), side)
-    os.chmod(path.with_suffix(".json"), _FILE_MODE)
     return path
 
 

@@ -1,5 +1,5 @@
-"""BVH export of SMPL-X motion: ``save_bvh`` for ``generate -o OUT.bvh``, ``BvhRecorder`` for
-``stream --record OUT.bvh``.
+"""BVH export of SMPL-X motion: ``save_bvh`` for motion arrays, ``BvhRecorder`` for
+``stream --record OUT.bvh`` and ``generate -o OUT.bvh`` (frames staged on disk, any length).
 
 The file, precisely:
 
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from speechact.driver.sinks.recorder import FrameRecorder
+from speechact.driver.sinks.recorder import FrameRecorder, Staging
 from speechact.model.body import layout
 from speechact.model.body.skeleton import Skeleton, default_skeleton, skeleton_from_body
 from speechact.model.errors import InputError
@@ -130,6 +130,21 @@ def _check_motion(poses, trans) -> tuple[np.ndarray, np.ndarray]:
     return poses, trans
 
 
+def _check_fps(fps: float) -> float:
+    if not (np.isfinite(fps) and fps > 0):
+        raise InputError(f"save_bvh: fps must be > 0, got {fps}")
+    return float(fps)
+
+
+def write_bvh(f, skeleton: Skeleton, frames: int, blocks, fps: float = layout.MOTION_FPS) -> None:
+    """Write a BVH file to the text stream ``f``: the header for ``frames`` frames, then the rows
+    of each ``(poses (k, 165), trans (k, 3))`` block of ``blocks`` (their k add up to ``frames``)."""
+    f.write(bvh_hierarchy(skeleton))
+    f.write(f"MOTION\nFrames: {frames}\nFrame Time: {1.0 / fps:.7f}\n")
+    for poses, trans in blocks:
+        np.savetxt(f, bvh_motion_values(skeleton, poses, trans), fmt="%.5f", delimiter=" ")
+
+
 def save_bvh(
     path: str | Path,
     poses,
@@ -147,24 +162,36 @@ def save_bvh(
     Raises InputError for bad shapes or non-finite values. Returns the path written.
     """
     poses, trans = _check_motion(poses, trans)
-    if not (np.isfinite(fps) and fps > 0):
-        raise InputError(f"save_bvh: fps must be > 0, got {fps}")
+    fps = _check_fps(fps)
     skeleton = default_skeleton(betas) if body is None else skeleton_from_body(body, betas)
-    values = bvh_motion_values(skeleton, poses, trans)
     path = Path(path)
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="ascii", newline="\n") as f:
-            f.write(bvh_hierarchy(skeleton))
-            f.write(f"MOTION\nFrames: {values.shape[0]}\nFrame Time: {1.0 / fps:.7f}\n")
-            np.savetxt(f, values, fmt="%.5f", delimiter=" ")
+            write_bvh(f, skeleton, poses.shape[0], [(poses, trans)], fps)
     return path
 
 
 class BvhRecorder(FrameRecorder):
-    """``--record OUT.bvh``: keeps every frame, writes the BVH atomically on close."""
+    """``--record OUT.bvh``: frames staged on disk in blocks (see ``recorder``), the BVH written
+    at close a block at a time: the header with the final frame count, then the rows."""
 
     name = "bvh-recorder"
     kind = "bvh"
 
-    def save(self, arrays: dict[str, np.ndarray]) -> Path:
-        return save_bvh(self.path, arrays["poses"], arrays["trans"], self.betas)
+    def assemble(self, tmp: Path, staging: Staging) -> None:
+        skeleton = default_skeleton(self.betas)
+        blocks = self._checked_blocks(staging)
+        with open(tmp, "w", encoding="ascii", newline="\n") as f:
+            write_bvh(f, skeleton, staging.frames, blocks)
+
+    @staticmethod
+    def _checked_blocks(staging: Staging):
+        start = 0
+        for poses, trans in zip(staging.rows("poses"), staging.rows("trans"), strict=True):
+            for name, a in (("poses", poses), ("trans", trans)):
+                bad = ~np.isfinite(a)
+                if bad.any():
+                    row = start + int(np.argwhere(bad)[0][0])
+                    raise InputError(f"BVH recording: {name} has NaN/inf (first at frame {row})")
+            start += poses.shape[0]
+            yield poses.astype(np.float64), trans.astype(np.float64)

@@ -13,7 +13,7 @@ import soundfile as sf
 from speechact.driver.audio import load_audio_16k
 from speechact.driver.cli import main
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.runtime import METADATA_FILE, generate_offline
+from speechact.model.runtime import METADATA_FILE, MotionEngine, OnnxRunner, generate_offline
 from tests.conftest import LIBRIVOX, TAKE1
 from tests.fakes.tiny_model import tiny_model
 
@@ -40,8 +40,15 @@ def test_generate_writes_beat2_layout(tiny, tmp_path):
         )
         assert int(z["mocap_frame_rate"]) == 30 and z["poses"].dtype == np.float32
     m = load_motion_npz(out)  # the project's own BEAT2 checker accepts it
-    ref = generate_offline(tiny.model_dir, load_audio_16k(LIBRIVOX))
-    np.testing.assert_array_equal(m["poses"], ref["poses"])
+    # generate runs the streaming engine: exactly what a stream of the same audio gives, in any
+    # block size; the batched offline path agrees to float rounding
+    engine = MotionEngine(OnnxRunner(tiny.model_dir))
+    x = load_audio_16k(LIBRIVOX)
+    frames = [f for i in range(0, x.shape[0], 777) for f in engine.push(x[i : i + 777])] + engine.flush()
+    np.testing.assert_array_equal(m["poses"], np.stack([f.poses for f in frames]))
+    np.testing.assert_array_equal(m["expressions"], np.stack([f.expressions for f in frames]))
+    ref = generate_offline(tiny.model_dir, x)
+    assert np.abs(m["poses"] - ref["poses"]).max() < 1e-4
     assert sorted(p.name for p in tmp_path.iterdir()) == ["talk.npz"]
 
 

@@ -140,16 +140,16 @@ def test_stdin_raw_float32_equals_generate_and_a_cut_sample_is_a_one_line_error(
     assert np.abs(got["poses"] - ref["poses"]).max() < 1e-4
     cut = tmp_path / "cut.npz"
     r = _cli([*base, "--record", str(cut)], input=raw[: 4 * 50_000 + 3])
-    err = r.stderr.decode().strip()
-    assert r.returncode == 2 and len(err.splitlines()) == 1 and "mid-sample" in err, err
-    # The recorder writes atomically: no partial file; if it kept what was streamed before the
-    # error, that is a complete, valid recording of the whole samples.
+    err = r.stderr.decode().strip().splitlines()
+    assert r.returncode == 2 and len(err) == 2 and "mid-sample" in err[1], err
+    # The recorder writes atomically and never puts a failed stream's frames in the target:
+    # what was streamed before the error is a valid recording in cut.partial.npz, said on stderr.
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
-    if cut.exists():
-        kept = _load(cut)
-        n = kept["poses"].shape[0]
-        assert 0 < n <= 50_000 * 30 // 16000
-        assert np.abs(kept["poses"] - generated["poses"][:n]).max() < 1e-4
+    assert not cut.exists() and "cut.partial.npz" in err[0]
+    kept = _load(tmp_path / "cut.partial.npz")
+    n = kept["poses"].shape[0]
+    assert 0 < n <= 50_000 * 30 // 16000
+    assert np.abs(kept["poses"] - generated["poses"][:n]).max() < 1e-4
 
 
 def test_stream_and_generate_run_where_torch_cannot_be_imported(tiny, generated, tmp_path):
@@ -173,7 +173,9 @@ def test_bad_input_one_line_errors(tiny, tmp_path, capsys):
 
     def stream(*args):
         rc = main(["stream", *args, "--fast", "--record", str(rec), "--quiet"])
-        err = capsys.readouterr().err.strip()
+        # (a stream that failed after its first frames also says where it kept them)
+        lines = capsys.readouterr().err.strip().splitlines()
+        err = "\n".join(ln for ln in lines if not ln.startswith("recording incomplete"))
         assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("speechact stream: error: "), err
         return err
 
