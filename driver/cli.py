@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from speechact import __version__
 from speechact.driver.commands import COMMANDS
+from speechact.driver.stream import Terminated, sigterm_raises
 from speechact.model.errors import InputError, NotBuiltError
 
 EPILOG = """\
@@ -42,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        with sigterm_raises():
+            return int(args.func(args) or 0)
     except InputError as e:
         print(f"speechact {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -51,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         return 3
     except KeyboardInterrupt:
         print(f"speechact {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return 128 + signal.SIGINT
+    except Terminated:
+        print(f"speechact {args.command}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,8 +2,15 @@
 
 Sources own their pacing (a live microphone arrives in real time by itself; a file or a
 recording is paced unless ``--fast``), so the loop itself never sleeps. Every way out of the
-loop -- end of stream, Ctrl-C, SIGTERM, an exception -- closes every sink in ``finally``, which
-is where robot sinks ease to neutral and disable torque.
+loop -- end of stream, Ctrl-C, SIGTERM, an exception, a sink that failed -- closes every sink in
+``finally``, which is where robot sinks ease to neutral and disable torque.
+
+What the operator sees (on ``out``, stderr): the status line (redrawn in place on a terminal,
+one line every ``LOG_EVERY_S`` otherwise), every sink message (``take_messages()``: a bus fault,
+a lost port, reconnect attempts, the give-up, a torque-off that was not confirmed) on its own
+line when it happens, and the close errors at the end. ``exit_status(stats)`` is the process's
+exit status: 0 only for a normal end, 128 + the signal for SIGINT / SIGTERM, 1 when a sink
+failed or did not close cleanly.
 """
 
 from __future__ import annotations
@@ -20,6 +27,11 @@ import numpy as np
 
 from speechact.model.fileio import atomic_write_json
 from speechact.model.frame import MotionFrame
+
+
+class SinkFailed(RuntimeError):
+    """Raised by a sink's ``write`` when it can no longer do its job: the stream stops, says so,
+    and ends with exit status 1 (every sink is still closed)."""
 
 
 class Sink(Protocol):
@@ -41,8 +53,60 @@ class FrameSource(Protocol):
     def stats(self) -> dict: ...
 
 
+LOG_EVERY_S = 5.0  # status line period when stderr is not a terminal (a log file, a service)
+NORMAL_ENDS = ("end of stream", "duration reached")
+SIGNAL_EXIT = {"interrupted": 128 + signal.SIGINT, "terminated": 128 + signal.SIGTERM}
+
+
 class Terminated(Exception):
     """SIGTERM arrived: unwind like Ctrl-C so every sink's ``close`` runs."""
+
+
+def exit_status(stats: dict) -> int:
+    """The process exit status for a finished stream (see the module docstring)."""
+    if stats["reason"] in SIGNAL_EXIT:
+        return SIGNAL_EXIT[stats["reason"]]
+    if stats["reason"] not in NORMAL_ENDS or stats["close_errors"]:
+        return 1
+    return 0
+
+
+class _Console:
+    """The status line and sink messages on one stream (a terminal or a log)."""
+
+    def __init__(self, out, every_s: float | None, log_every_s: float) -> None:
+        self.out = out
+        try:
+            self.tty = bool(out.isatty())
+        except (AttributeError, ValueError):
+            self.tty = False
+        self.every_s = every_s if (every_s is None or self.tty) else max(every_s, log_every_s)
+        self._drawn = False
+
+    def status(self, line: str) -> None:
+        if self.tty:
+            print("\r\033[K" + line, end="", file=self.out, flush=True)
+            self._drawn = True
+        else:
+            print(line, file=self.out, flush=True)
+
+    def message(self, line: str) -> None:
+        if self._drawn:
+            print("\r\033[K", end="", file=self.out)
+            self._drawn = False
+        print(line, file=self.out, flush=True)
+
+    def end(self) -> None:
+        if self._drawn:
+            print(file=self.out, flush=True)
+            self._drawn = False
+
+
+def _messages(console: _Console, sinks) -> None:
+    for sink in sinks:
+        take = getattr(sink, "take_messages", None)
+        for line in take() if take else ():
+            console.message(line)
 
 
 @contextmanager
@@ -78,6 +142,7 @@ def run_stream(
     status_every_s: float | None = None,
     stats_json: str | Path | None = None,
     out=sys.stderr,
+    log_every_s: float = LOG_EVERY_S,
 ) -> dict:
     """Run ``source`` into ``sinks`` until the source ends or ``duration_s`` of stream time.
 
@@ -90,6 +155,8 @@ def run_stream(
     t0 = time.monotonic()
     last_status = t0
     reason = "end of stream"
+    failure = None
+    console = _Console(out, status_every_s, log_every_s)
     try:
         with sigterm_raises():
             for sink in sinks:
@@ -102,28 +169,44 @@ def run_stream(
                         raise StopIteration
                     w0 = time.perf_counter()
                     for sink in opened:
-                        sink.write(frame)
+                        try:
+                            sink.write(frame)
+                        except SinkFailed as e:
+                            e.sink = sink.name
+                            raise
                     write_s.append(time.perf_counter() - w0)
                     frames += 1
+                _messages(console, opened)
                 now = time.monotonic()
-                if status_every_s and now - last_status >= status_every_s:
+                if console.every_s and now - last_status >= console.every_s:
                     last_status = now
                     parts = [f"t={frames / 30:6.1f}s frames={frames}"]
                     for s in (source, *opened):
                         line = s.stats().get("status")
                         if line:
                             parts.append(line)
-                    print("\r" + "  ".join(parts), end="", file=out, flush=True)
+                    console.status("  ".join(parts))
     except StopIteration:
         pass
     except KeyboardInterrupt:
         reason = "interrupted"
     except Terminated:
         reason = "terminated"
+    except SinkFailed as e:
+        reason = "sink failed"
+        failure = f"{getattr(e, 'sink', None) or 'sink'}: {e}"
     finally:
         errors = []
+        # A stream that did not end normally (an exception on its way out, a signal, a failed
+        # sink) tells the sinks that care (the recorder keeps a .partial file, not the target).
+        if sys.exc_info()[1] is not None:
+            incomplete = "the stream failed"
+        else:
+            incomplete = None if reason in NORMAL_ENDS else reason
         for sink in reversed(opened):
             try:
+                if incomplete and hasattr(sink, "mark_incomplete"):
+                    sink.mark_incomplete(incomplete)
                 sink.close()
             except Exception as e:  # keep closing the others: a robot must still reach neutral
                 errors.append(f"{sink.name}: {e}")
@@ -131,8 +214,12 @@ def run_stream(
             source.close()
         except Exception as e:
             errors.append(f"source: {e}")
-        if status_every_s:
-            print(file=out)
+        console.end()
+        _messages(console, opened)
+        if failure and failure not in errors:
+            errors.insert(0, failure)
+        for e in errors:
+            console.message(f"error: {e}")
     stats = {
         "reason": reason,
         "frames": frames,

@@ -17,7 +17,8 @@ Limit. The Bus Watchdog stops a servo and sets the register to -1 when no instru
 arrives for its period.
 
 Faults (``set_fault`` / ``vanish`` / ``restore``, or a ``FaultSchedule``): ``silent`` (stops
-answering), ``overload`` / ``overheat`` (Hardware Error Status bits 5 / 2, torque shut down
+answering), ``mute`` (obeys every instruction, sends no status packet), ``overload`` /
+``overheat`` (Hardware Error Status bits 5 / 2, torque shut down
 until a reboot after the fault clears), ``crc`` (corrupted status CRC), ``late`` (replies
 delayed by ``value`` ms), and the port vanishing and coming back (the pty closes and a new one
 appears behind the same path, like a USB adapter unplugged and replugged).
@@ -60,7 +61,7 @@ INST_SYNC_READ, INST_SYNC_WRITE, INST_STATUS = 0x82, 0x83, 0x55
 BROADCAST = 0xFE
 ERR_RESULT_FAIL, ERR_INSTRUCTION, ERR_CRC, ERR_RANGE, ERR_LENGTH, ERR_LIMIT, ERR_ACCESS = 1, 2, 3, 4, 5, 6, 7
 HW_OVERLOAD, HW_OVERHEAT = 1 << 5, 1 << 2
-SERVO_FAULTS = ("silent", "overload", "overheat", "crc", "late")
+SERVO_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late")
 
 _BY_ADDRESS: dict[int, Register] = {}
 for _r in REGISTERS:
@@ -438,7 +439,7 @@ class DxlChain:
 
     def _send(self, data: bytes) -> None:
         fd = self._master
-        if fd is None:
+        if fd is None or not data:
             return
         try:
             os.write(fd, data)
@@ -466,6 +467,9 @@ class DxlChain:
         return pkt
 
     def _status(self, s: SimServo, params: bytes | list[int] = b"", code: int = 0) -> tuple[float, bytes]:
+        if "mute" in s.faults:
+            self._count("muted_replies")
+            return 0.0, b""  # it did what it was told; its reply never reaches the host
         pkt = bytearray(build_packet(s.servo_id, INST_STATUS, params, error=s.status_error(code)))
         if "crc" in s.faults:
             pkt[-1] ^= 0x5A

@@ -3,7 +3,9 @@
 SPEC is a comma-separated list of ``KIND[:ID][=VALUE][@START[-END]]`` (times in seconds since
 the mock started; no ``@`` = from the start; no ``-END`` = until the end):
 
-- ``silent:3@2-4``   servo/motor 3 stops answering from 2 s to 4 s
+- ``silent:3@2-4``   servo/motor 3 stops answering from 2 s to 4 s (and ignores instructions)
+- ``mute:3@2``       servo/motor 3 still obeys every instruction but sends no reply (a broken
+  return line, a transceiver that only receives): the case where shutdown must not wait on reads
 - ``overload:5@1-2`` hardware error: overload (Dynamixel bit 5; Damiao state 0xE)
 - ``overheat:5@1``   hardware error: overheating (Dynamixel bit 2; Damiao state 0xB)
 - ``crc:2@3-3.5``    servo 2's replies arrive with a corrupted CRC (CAN: malformed replies)
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 
 from speechact.model.errors import InputError
 
-FAULT_KINDS = ("silent", "overload", "overheat", "crc", "late", "vanish")
+FAULT_KINDS = ("silent", "mute", "overload", "overheat", "crc", "late", "vanish")
 
 
 @dataclass

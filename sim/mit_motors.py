@@ -14,6 +14,7 @@ Each motor behaves like mini-cheetah-style firmware (T-Motor / CubeMars AK, Dami
   timeout; Damiao reports state 0xD, communication lost) and needs an enter frame again.
 
 Faults (same spec as the Dynamixel chain, ``sim.faults``): ``silent`` (no replies),
+``mute`` (obeys every frame, replies are lost),
 ``overheat`` / ``overload`` (Damiao states 0xB / 0xE, the motor disables and latches the error
 until a clear frame after the fault ends), ``crc`` (malformed replies: wrong length), ``late``
 (replies delayed by ``value`` ms), ``vanish`` (the whole bus goes quiet, as when the adapter or
@@ -44,7 +45,7 @@ from speechact.sim.faults import FaultSchedule
 MIT_CLEAR = bytes([0xFF] * 7 + [0xFB])
 STATE_DISABLED, STATE_ENABLED, STATE_COMM_LOST = 0x0, 0x1, 0xD
 FAULT_STATES = {"overheat": 0xB, "overload": 0xE}
-MOTOR_FAULTS = ("silent", "overload", "overheat", "crc", "late")
+MOTOR_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late")
 
 
 @dataclass
@@ -213,6 +214,8 @@ class MitMotorBank:
                 if msg is not None and not msg.is_extended_id:
                     replies = self._handle(msg, now)
             for delay_s, out in replies:
+                if out is None:
+                    continue
                 if delay_s > 0:
                     time.sleep(delay_s)
                 try:
@@ -266,7 +269,10 @@ class MitMotorBank:
             m.goal_log.append((now, m.p_des, m.kp))
         return [self._reply(m)]
 
-    def _reply(self, m: SimMitMotor) -> tuple[float, can.Message]:
+    def _reply(self, m: SimMitMotor) -> tuple[float, can.Message | None]:
+        if "mute" in m.faults:
+            self._count("muted_replies")
+            return 0.0, None  # it obeyed; its reply never reaches the host
         data = m.reply()
         if "crc" in m.faults:
             data = data[:-1]  # a damaged frame: wrong length

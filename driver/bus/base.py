@@ -15,8 +15,15 @@ angle, 0 = centre), never ticks or CAN ids. Calls::
 Faults that affect single servos never raise from ``read_positions`` / ``write_positions``:
 the other servos keep moving. They are recorded as typed errors (``BusTimeout``,
 ``ServoError`` with its bits, ``CorruptReply``) in ``take_events()`` and counted in
-``fault_counts``. Whole-bus failures raise: ``BusDisconnected`` once the port has been gone
-for longer than the reconnect budget, ``BusTimeout`` from ``open()`` when a servo is missing.
+``fault_counts``; recoveries (a servo answering again, a port reconnected) are events too but
+are counted apart, in ``recovery_counts``, so that a fault that healed is still one fault.
+Whole-bus failures raise: ``BusDisconnected`` once the port has been gone for longer than the
+reconnect budget, ``BusTimeout`` from ``open()`` when a servo is missing.
+
+``set_torque(False)`` is the last word to the servos and never trusts the bus's own idea of
+which servos are alive: it addresses every servo (one by one and, where the protocol has one,
+by broadcast), repeats, and leaves the joints that never confirmed in
+``torque_off_unconfirmed`` (all of them when the port is gone), for the caller to report.
 """
 
 from __future__ import annotations
@@ -69,14 +76,19 @@ class BusDisconnected(BusError):
     kind = "disconnect"
 
 
+FAULT, RECOVERY, INFO = "fault", "recovery", "info"
+
+
 @dataclass
 class BusEvent:
-    """One thing that happened on a bus: a fault (``error`` set) or a recovery (``error`` None)."""
+    """One thing that happened on a bus: a ``fault`` (``error`` set for typed errors), a
+    ``recovery`` (a servo or the port is back) or ``info`` (a reconnect attempt)."""
 
     kind: str
     joint: str | None
     message: str
     error: BusError | None = None
+    level: str = FAULT
 
 
 @dataclass
@@ -88,6 +100,7 @@ class FaultLog:
     """
 
     counts: dict[str, int] = field(default_factory=dict)
+    recoveries: dict[str, int] = field(default_factory=dict)
     events: list[BusEvent] = field(default_factory=list)
     max_events: int = 1000
     repeat_s: float = 1.0
@@ -98,12 +111,24 @@ class FaultLog:
         self._add(BusEvent(err.kind, err.joint, str(err), err))
 
     def note(self, kind: str, joint: str | None, message: str) -> None:
+        """A fault without a typed error (e.g. a late reply): counted with the faults."""
         self._add(BusEvent(kind, joint, message))
+
+    def recovered(self, kind: str, joint: str | None, message: str) -> None:
+        """Something came back (``recovered``, ``reconnect``): counted apart from the faults."""
+        self._add(BusEvent(kind, joint, message, level=RECOVERY))
+
+    def info(self, kind: str, joint: str | None, message: str) -> None:
+        """Worth telling the operator (a reconnect attempt), counted nowhere."""
+        self._add(BusEvent(kind, joint, message, level=INFO))
 
     def _add(self, ev: BusEvent) -> None:
         now = time.monotonic()
         with self._lock:
-            self.counts[ev.kind] = self.counts.get(ev.kind, 0) + 1
+            if ev.level == FAULT:
+                self.counts[ev.kind] = self.counts.get(ev.kind, 0) + 1
+            elif ev.level == RECOVERY:
+                self.recoveries[ev.kind] = self.recoveries.get(ev.kind, 0) + 1
             key = (ev.kind, ev.joint)
             if now - self._last.get(key, -1e9) < self.repeat_s:
                 return
@@ -121,6 +146,10 @@ class FaultLog:
         with self._lock:
             return dict(self.counts)
 
+    def recovery_snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.recoveries)
+
 
 class ReconnectTimer:
     """When a lost link is retried and when to give up, for the buses' ``poll``.
@@ -137,6 +166,7 @@ class ReconnectTimer:
         self._clock = clock
         self.since: float | None = None
         self._next_s = 0.0
+        self.attempts = 0
 
     def lost(self) -> None:
         now = self._clock()
@@ -150,10 +180,16 @@ class ReconnectTimer:
         if now_s < self._next_s:
             return False
         self._next_s = now_s + self.interval_s
+        self.attempts += 1
         return True
+
+    def gone_s(self, now_s: float) -> float:
+        """How long the link has been gone (0 while it works)."""
+        return 0.0 if self.since is None else now_s - self.since
 
     def back(self) -> None:
         self.since = None
+        self.attempts = 0
 
 
 class Bus(ABC):
@@ -164,6 +200,8 @@ class Bus(ABC):
 
     def __init__(self) -> None:
         self.log = FaultLog()
+        self.torque_off_unconfirmed: tuple[str, ...] = ()
+        self.torque_off_sent = False  # the last torque-off reached the wire (the port was there)
 
     @abstractmethod
     def open(self) -> None: ...
@@ -178,7 +216,9 @@ class Bus(ABC):
     def write_positions(self, positions: dict[str, float]) -> None: ...
 
     @abstractmethod
-    def set_torque(self, enabled: bool) -> None: ...
+    def set_torque(self, enabled: bool) -> None:
+        """On: hold the present positions. Off: sent to every servo whatever its state, repeated;
+        joints that did not confirm are left in ``torque_off_unconfirmed``."""
 
     def poll(self, now_s: float) -> list[str]:
         """Maintenance between ticks; returns joints that recovered (resync them). Default: none."""
@@ -195,6 +235,14 @@ class Bus(ABC):
     @property
     def fault_counts(self) -> dict[str, int]:
         return self.log.snapshot()
+
+    @property
+    def recovery_counts(self) -> dict[str, int]:
+        return self.log.recovery_snapshot()
+
+    def link_state(self, now_s: float) -> str | None:
+        """None while the link works; otherwise a short phrase for the status line."""
+        return None if self.connected else "link lost"
 
     def take_events(self) -> list[BusEvent]:
         return self.log.take()

@@ -53,6 +53,7 @@ from speechact.retarget_robot.actuators import (
 from speechact.retarget_robot.description import BusConfig, JointConfig
 
 MIT_CLEAR = bytes([0xFF] * 7 + [0xFB])
+TORQUE_OFF_ROUNDS = 3  # exit-MIT-mode rounds at shutdown
 IO_ERRORS = (can.CanError, OSError, ValueError)
 
 
@@ -364,11 +365,13 @@ class CanMitBus(Bus):
     def set_torque(self, enabled: bool) -> None:
         """On: hold the present positions with the joints' gains. Off: zero gains, then disable."""
         with self._lock:
-            if not self._connected:
-                self._torque = bool(enabled)
+            if not self._connected and enabled:
+                self._torque = True
                 return
             try:
-                if enabled:
+                if not self._connected:
+                    self._torque = False
+                elif enabled:
                     if not self._entered:
                         for mot in self._motors.values():
                             if mot.state == "ok":
@@ -378,16 +381,39 @@ class CanMitBus(Bus):
                     self._round({n: m.p_rad for n, m in self._motors.items()})
                 else:
                     self._torque = False
-                    if self._entered:
+                    if self._entered:  # zero gains first: passive before disabled
                         self._round({n: m.target_rad for n, m in self._motors.items()})
-                        for mot in self._motors.values():
-                            self._send(mot, MIT_EXIT)
-                        self._collect(
-                            {m.name for m in self._motors.values() if m.state == "ok"}, self.reply_timeout_s
-                        )
-                        self._entered = False
             except IO_ERRORS as e:
                 self._lost(f"interface error ({type(e).__name__}: {e})")
+            if not enabled:
+                self.torque_off_unconfirmed = self._exit_everywhere()
+                self._entered = False
+
+    def _exit_everywhere(self) -> tuple[str, ...]:
+        """The exit-MIT-mode frame (``FF..FD``) to every motor, whatever its state, in up to
+        ``TORQUE_OFF_ROUNDS`` rounds; a motor's reply is its confirmation. Returns who never
+        confirmed (every motor when the interface is gone)."""
+        left = list(self._motors.values())
+        if not self._connected and not self._closed:
+            try:  # a bus that went quiet may still carry frames to motors that cannot answer
+                self._connect()
+            except BusDisconnected:
+                pass
+        self.torque_off_sent = False
+        if not self._connected:
+            return tuple(m.name for m in left)
+        try:
+            for _ in range(TORQUE_OFF_ROUNDS):
+                for mot in left:
+                    self._send(mot, MIT_EXIT)
+                    self.torque_off_sent = True
+                got = self._collect({m.name for m in left}, self.reply_timeout_s)
+                left = [m for m in left if m.name not in got]
+                if not left:
+                    break
+        except IO_ERRORS as e:
+            self._lost(f"interface error ({type(e).__name__}: {e})")
+        return tuple(m.name for m in left)
 
     def poll(self, now_s: float) -> list[str]:
         """Re-enter silent motors, clear and re-enter faulted ones, detect a dead bus, reconnect."""
@@ -409,7 +435,7 @@ class CanMitBus(Bus):
                     if self._enter(mot, 1) and mot.fault_code is None:
                         mot.state, mot.misses = "ok", 0
                         back.append(mot.name)
-                        self.log.note(
+                        self.log.recovered(
                             "recovered", mot.name, f"joint {mot.name!r} id {mot.id} back (was {was})"
                         )
             except IO_ERRORS as e:
@@ -420,6 +446,12 @@ class CanMitBus(Bus):
     def _try_reconnect(self, now_s: float) -> list[str]:
         if not self._reconnect.due(now_s, f"CAN {self.interface}:{self.channel}: no answer"):
             return []
+        self.log.info(
+            "reconnect_attempt",
+            None,
+            f"CAN {self.interface}:{self.channel}: reconnecting (attempt {self._reconnect.attempts}, "
+            f"gone {self._reconnect.gone_s(now_s):.1f} s of {self._reconnect.timeout_s:.1f} s allowed)",
+        )
         try:
             self._connect()
         except BusDisconnected:
@@ -440,8 +472,14 @@ class CanMitBus(Bus):
             return []
         self._entered = True
         self._reconnect.back()
-        self.log.note("reconnect", None, f"CAN {self.interface}:{self.channel}: {len(back)} motors back")
+        self.log.recovered("reconnect", None, f"CAN {self.interface}:{self.channel}: {len(back)} motors back")
         return back
+
+    def link_state(self, now_s: float) -> str | None:
+        if self._connected or self._closed:
+            return None
+        r = self._reconnect
+        return f"CAN lost {r.gone_s(now_s):.1f}s, reconnecting (try {r.attempts})"
 
     def health(self) -> dict[str, str]:
         with self._lock:

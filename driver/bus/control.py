@@ -11,6 +11,12 @@ shutdown (ease to neutral) and ``join()`` waits for it; the thread then disables
 closes the bus, in ``finally``, whatever ended the loop (done, a fatal bus error, an exception).
 The limit check at the write point is independent of the filter: ``limit_violations`` counts
 commands outside the joint limits that reached the bus (the filter makes it 0).
+
+Shutdown never waits on replies that stopped: once the ease has begun, ``bus.poll`` (probing
+silent servos, reconnecting) is no longer called and only servos that still answer are read, so
+the ease runs at the control rate; torque-off then goes to every servo (``Bus.set_torque``) and
+``torque_off`` is True only if every one confirmed. The bus's events (faults, recoveries,
+reconnect attempts) are kept as operator messages, ``take_messages()``.
 """
 
 from __future__ import annotations
@@ -21,9 +27,11 @@ from collections import deque
 
 import numpy as np
 
-from speechact.driver.bus.base import Bus, BusDisconnected
+from speechact.driver.bus.base import FAULT, Bus, BusDisconnected
 from speechact.retarget_robot.description import JointConfig, SafetyConfig
-from speechact.retarget_robot.safety import DONE, JointLimits, Supervisor
+from speechact.retarget_robot.safety import DONE, SHUTDOWN, JointLimits, Supervisor
+
+RATE_WINDOW_S = 1.0  # the status line's bus rate is measured over this last stretch
 
 
 def _pct(values, q) -> float | None:
@@ -77,7 +85,10 @@ class BusController:
         self.settle_timed_out = False
         self.error: str | None = None
         self.torque_off_ok: bool | None = None
+        self.torque_off_unconfirmed: tuple[str, ...] = ()
         self.started = False
+        self._messages: deque = deque(maxlen=200)
+        self._write_times: deque = deque(maxlen=4096)
 
     # --------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -147,7 +158,9 @@ class BusController:
                     self._pending.append((t_s, origin if origin is not None else arrival))
                 if self._stop.is_set():
                     sup.begin_shutdown(now)
-                back = bus.poll(now)
+                easing_out = sup.phase in (SHUTDOWN, DONE)
+                back = bus.poll(now) if not easing_out else []
+                self._collect_events()
                 resynced = self._resync(back) if back else []
                 cmd = sup.tick(now)
                 outside = ~self.limits.within(cmd)
@@ -160,10 +173,13 @@ class BusController:
                     self.velocity_violations += int(fast.sum())
                 bus.write_positions(dict(zip(self.names, cmd.tolist())))
                 w = self._clock()
-                self.writes += 1
-                if self._first_write_s is None:
-                    self._first_write_s = w
-                self._last_write_s = w
+                if bus.connected:  # a write to a lost port reached nothing
+                    self.writes += 1
+                    if self._first_write_s is None:
+                        self._first_write_s = w
+                    self._last_write_s = w
+                    with self._state_lock:
+                        self._write_times.append(w)
                 with self._state_lock:
                     self._last_cmd = cmd
                 tau = sup.tau_s
@@ -201,19 +217,64 @@ class BusController:
                     next_t = self._clock()
         except BusDisconnected as e:
             self.error = f"bus lost: {e}"
+            self._say(f"{self.error}")
         except Exception as e:  # keep the finally below: torque must go off
             self.error = f"{type(e).__name__}: {e}"
+            self._say(f"control loop failed: {self.error}")
         finally:
             try:
                 bus.set_torque(False)
-                self.torque_off_ok = bus.connected
+                self.torque_off_unconfirmed = tuple(bus.torque_off_unconfirmed)
+                self.torque_off_ok = not self.torque_off_unconfirmed
             except Exception as e:
+                self.torque_off_unconfirmed = self.names
                 self.torque_off_ok = False
                 self.error = self.error or f"torque off failed: {e}"
+            if self.torque_off_unconfirmed:
+                miss = self.torque_off_unconfirmed
+                what = "any servo" if len(miss) == len(self.names) else ", ".join(miss)
+                if bus.torque_off_sent:
+                    msg = (
+                        f"torque off sent to every servo but NOT confirmed by {what} ({len(miss)} of "
+                        f"{len(self.names)}): check that they are limp, or cut their power"
+                    )
+                else:
+                    msg = (
+                        "torque off could NOT be sent (the port is gone): the servos hold their last "
+                        "goal (the Bus Watchdog / motor timeout stopped them); cut their power"
+                    )
+                self.error = f"{self.error}; {msg}" if self.error else msg
+                self._say(msg)
+            self._collect_events()
             try:
                 bus.close()
             except Exception as e:
                 self.error = self.error or f"close failed: {e}"
+
+    def _say(self, text: str) -> None:
+        self._messages.append(f"bus {self.name!r}: {text}")
+
+    def _collect_events(self) -> None:
+        for ev in self.bus.take_events():
+            tag = "fault" if ev.level == FAULT else ev.level
+            self._messages.append(f"bus {self.name!r} {tag}: {ev.message}")
+
+    def take_messages(self) -> list[str]:
+        """Operator messages since the last call: bus faults, recoveries, reconnect attempts,
+        the give-up and unconfirmed torque-off (each already rate-limited per kind and joint)."""
+        out = []
+        while self._messages:
+            out.append(self._messages.popleft())
+        return out
+
+    def recent_hz(self) -> float:
+        """Bus writes per second over the last ``RATE_WINDOW_S`` (0 when writes stopped)."""
+        now = self._clock()
+        with self._state_lock:
+            recent = [w for w in self._write_times if now - w <= RATE_WINDOW_S]
+        if len(recent) < 2 or now - recent[-1] > 5 * self.period_s:
+            return 0.0
+        return (len(recent) - 1) / (recent[-1] - recent[0]) if recent[-1] > recent[0] else 0.0
 
     def _settled(self, present: dict[str, float] | None) -> bool:
         """Every answering servo within the neutral tolerance of its neutral angle."""
@@ -274,7 +335,10 @@ class BusController:
             "settle_timed_out": self.settle_timed_out,
             "deadline_misses": self.deadline_misses,
             "dropped_targets": self.dropped_targets,
+            "recent_hz": self.recent_hz(),
             "faults": self.bus.fault_counts,
+            "recoveries": self.bus.recovery_counts,
+            "link": self.bus.link_state(self._clock()),
             "health": self.bus.health(),
             "latency_ms": {
                 "p50": None if not lat else _pct(lat, 50) * 1e3,
@@ -291,5 +355,7 @@ class BusController:
                 "max": max(trk) if trk else None,
             },
             "torque_off": self.torque_off_ok,
+            "torque_off_unconfirmed": list(self.torque_off_unconfirmed),
+            "running": self.running,
             "error": self.error,
         }

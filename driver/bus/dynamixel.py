@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from dynamixel_sdk import (
+    BROADCAST_ID,
     COMM_RX_CORRUPT,
     COMM_RX_TIMEOUT,
     COMM_SUCCESS,
@@ -67,6 +68,9 @@ IO_ERRORS = (OSError, termios.error)  # pyserial's SerialException is an OSError
 ADDR = {name: r.address for name, r in BY_NAME.items()}
 POSITION_MODE = 3
 PROFILE_MARGIN = 1.25  # the servo's own profile is a backstop above the filter's limits
+TORQUE_OFF_ROUNDS = 3  # broadcast + per-id torque-off rounds at shutdown
+PROBE_SPACING_S = 0.05  # at most one silent servo is pinged this often: a ping that times out costs
+# a whole status timeout, and fourteen silent servos must not eat the control rate
 REBOOT_SETTLE_S = 0.1
 
 
@@ -179,6 +183,7 @@ class DynamixelBus(Bus):
         self._closed = False
         self._sync_ids: tuple[int, ...] = ()
         self._gsr: GroupSyncRead | None = None
+        self._next_probe_any_s = 0.0
         self.stats = {"sync_writes": 0, "sync_reads": 0, "fallback_reads": 0, "retries": 0}
 
     # ----------------------------------------------------------------- connection
@@ -480,21 +485,55 @@ class DynamixelBus(Bus):
     def set_torque(self, enabled: bool) -> None:
         with self._lock:
             self._torque_wanted = bool(enabled)
+            if not enabled:
+                self.torque_off_unconfirmed = self._torque_off_everywhere()
+                return
             if not self._connected:
                 return
             for s in self._servos.values():
                 if s.state != "ok":
                     continue
                 try:
-                    if enabled:
-                        self._enable(s)
-                    else:
-                        self._write1(s, ADDR["torque_enable"], 0, "torque off")
+                    self._enable(s)
                 except IO_ERRORS as e:
                     self._lost(e)
                     return
                 except BusError as e:
                     self.log.fault(e)
+
+    def _torque_off_everywhere(self) -> tuple[str, ...]:
+        """Torque Enable = 0 to every servo, whatever state it is in; returns who never confirmed.
+
+        Each round is a broadcast write (no status packet: it reaches every servo that still
+        listens, even one whose replies are lost) and then a write to each unconfirmed servo by
+        id, whose status packet is the confirmation. Rounds repeat up to ``TORQUE_OFF_ROUNDS``.
+        A servo in a hardware-error state has torque off already; it confirms like the others.
+        """
+        unconfirmed = list(self._servos.values())
+        if not self._connected and not self._closed:
+            try:  # the port may be back (a replugged adapter): one try, no waiting
+                self._connect()
+            except BusDisconnected:
+                pass
+        self.torque_off_sent = False
+        if not self._connected:
+            return tuple(s.name for s in unconfirmed)
+        addr = ADDR["torque_enable"]
+        try:
+            for _ in range(TORQUE_OFF_ROUNDS):
+                self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, addr, 0)
+                self.torque_off_sent = True
+                left = []
+                for s in unconfirmed:
+                    result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, 0)
+                    if result != COMM_SUCCESS or error & 0x7F:
+                        left.append(s)
+                unconfirmed = left
+                if not unconfirmed:
+                    break
+        except IO_ERRORS as e:
+            self._lost(e)
+        return tuple(s.name for s in unconfirmed)
 
     def poll(self, now_s: float) -> list[str]:
         """Reconnect, probe silent servos, reboot and re-enable faulted ones (never blocks long).
@@ -507,12 +546,16 @@ class DynamixelBus(Bus):
             if not self._connected:
                 return self._try_reconnect(now_s)
             back = []
+            if now_s < self._next_probe_any_s:
+                return back
+            due = [s for s in self._servos.values() if s.state != "ok" and now_s >= s.next_probe_s]
+            if not due:
+                return back
+            s = min(due, key=lambda s: s.next_probe_s)  # the longest waiting; the others later
+            self._next_probe_any_s = now_s + PROBE_SPACING_S
             try:
-                for s in self._servos.values():
-                    if s.state == "ok" or now_s < s.next_probe_s:
-                        continue
-                    if self._probe(s, now_s):
-                        back.append(s.name)
+                if self._probe(s, now_s):
+                    back.append(s.name)
             except IO_ERRORS as e:
                 self._lost(e)
             return back
@@ -546,7 +589,7 @@ class DynamixelBus(Bus):
         except BusError:
             return False
         s.state, s.hw_bits = "ok", 0
-        self.log.note("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
+        self.log.recovered("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
         return resync
 
     def _still_tracking(self, s: _Servo) -> bool:
@@ -563,6 +606,12 @@ class DynamixelBus(Bus):
     def _try_reconnect(self, now_s: float) -> list[str]:
         if not self._reconnect.due(now_s, f"{self.port_name}: port gone"):
             return []
+        self.log.info(
+            "reconnect_attempt",
+            None,
+            f"{self.port_name}: reconnecting (attempt {self._reconnect.attempts}, port gone "
+            f"{self._reconnect.gone_s(now_s):.1f} s of {self._reconnect.timeout_s:.1f} s allowed)",
+        )
         try:
             self._connect()
         except BusDisconnected:
@@ -592,8 +641,14 @@ class DynamixelBus(Bus):
             self._drop_port()
             return []
         self._reconnect.back()
-        self.log.note("reconnect", None, f"{self.port_name}: reconnected; {len(back)} servos back")
+        self.log.recovered("reconnect", None, f"{self.port_name}: reconnected; {len(back)} servos back")
         return back
+
+    def link_state(self, now_s: float) -> str | None:
+        if self._connected or self._closed:
+            return None
+        r = self._reconnect
+        return f"port lost {r.gone_s(now_s):.1f}s, reconnecting (try {r.attempts})"
 
     def health(self) -> dict[str, str]:
         with self._lock:

@@ -107,7 +107,7 @@ def run(args) -> int:
     from speechact.driver.engine_source import EngineSource
     from speechact.driver.sinks.recorder import NpzRecorder
     from speechact.driver.sinks.robot import make_robot_sink
-    from speechact.driver.stream import run_stream
+    from speechact.driver.stream import exit_status, run_stream
     from speechact.model.runtime import MotionEngine, open_runner
 
     if args.seconds is not None and args.seconds <= 0:
@@ -156,8 +156,5 @@ def run(args) -> int:
         )
     finally:
         cleanup()
-    print("\n".join(summary_lines(stats, record)))
-    if stats["close_errors"]:
-        print("errors while closing: " + "; ".join(stats["close_errors"]), file=sys.stderr)
-        return 1
-    return 0
+    print("\n".join(summary_lines(stats, sinks[0].written or "nothing recorded")))  # sinks[0]: the recorder
+    return exit_status(stats)

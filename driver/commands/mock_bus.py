@@ -79,7 +79,7 @@ def run(args) -> int:
 
 
 def _serve(robot, args) -> int:
-    from speechact.driver.stream import Terminated, sigterm_raises
+    from speechact.driver.stream import SIGNAL_EXIT, Terminated, sigterm_raises
     from speechact.sim.dxl_chain import chain_for_robot
     from speechact.sim.faults import FaultSchedule
     from speechact.sim.mit_motors import motors_for_robot
@@ -110,6 +110,7 @@ def _serve(robot, args) -> int:
                     flush=True,
                 )
         t0 = time.monotonic()
+        status = 0
         with sigterm_raises():
             try:
                 while args.duration is None or time.monotonic() - t0 < args.duration:
@@ -118,14 +119,16 @@ def _serve(robot, args) -> int:
                         print(
                             "\r" + "  ".join(_status(m) for m in mocks), end="", file=sys.stderr, flush=True
                         )
-            except (KeyboardInterrupt, Terminated):
-                pass
+            except KeyboardInterrupt:
+                status = SIGNAL_EXIT["interrupted"]
+            except Terminated:
+                status = SIGNAL_EXIT["terminated"]
         if not args.quiet:
             print(file=sys.stderr)
     finally:
         for m in mocks:
             m.close()
-    return 0
+    return status
 
 
 def _status(mock) -> str:

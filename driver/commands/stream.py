@@ -63,12 +63,18 @@ def build_source(args):
 
 def run(args) -> int:
     from speechact.driver.sinks.recorder import NpzRecorder
-    from speechact.driver.stream import run_stream
+    from speechact.driver.stream import exit_status, run_stream
 
     if args.duration is not None and args.duration <= 0:
         raise InputError(f"--duration must be > 0 seconds, got {args.duration}")
     if args.threads < 1:
         raise InputError(f"--threads must be >= 1, got {args.threads}")
+    if args.fast and getattr(args, "robot", None):
+        raise InputError(
+            "--fast with --robot: the file would play faster than real time and the robot would chase "
+            "it at many times human speed (the safety filter clamps most of it); drop --fast to drive "
+            "a robot, or --robot to convert a file quickly"
+        )
     source = build_source(args)
     sinks = []
     if args.record and str(args.record).lower().endswith(".bvh"):
@@ -89,5 +95,12 @@ def run(args) -> int:
     )
     print(f"streamed {stats['frames']} frames ({stats['reason']})")
     if args.record:
-        print(f"recording: {args.record}")
-    return 1 if stats["close_errors"] else 0
+        import sys
+
+        recorder = sinks[0]  # the recorder is the first sink; an incomplete one has said where
+        if recorder.written is None and recorder.incomplete is None:
+            print(f"nothing recorded: no frame arrived; {args.record} not written", file=sys.stderr)
+            return 1
+        if recorder.written is not None and not recorder.partial:
+            print(f"recording: {recorder.written}")
+    return exit_status(stats)

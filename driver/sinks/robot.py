@@ -44,6 +44,7 @@ import numpy as np
 from speechact.driver.bus.base import Bus, BusError
 from speechact.driver.bus.control import BusController
 from speechact.driver.bus.spec import SPEC_HELP, BusSpec, parse_bus_spec
+from speechact.driver.stream import SinkFailed
 from speechact.model.body.skeleton import Skeleton, skeleton_from_body
 from speechact.model.errors import InputError
 from speechact.model.frame import MotionFrame
@@ -52,6 +53,9 @@ from speechact.retarget_robot.retarget import Retargeter
 
 MOCK_LATENCY_TIMER_MS = 4.0  # a pseudo-terminal has no USB latency timer
 MOCK_REPLY_TIMEOUT_MS = 15.0  # in-process virtual CAN: thread scheduling, not the wire, sets the delay
+# A reply from the in-process mock chain counts as late only past this: on a loaded 2-core host the
+# mock's thread is scheduled tens of ms late while nothing is wrong with the "servo".
+MOCK_LATE_MS = 30.0
 
 
 def add_arguments(p) -> None:
@@ -169,7 +173,11 @@ def build_buses(
                     chain = chain_for_robot(robot, b.name, initial_rad=init, schedule=sched).start()
                     mocks[b.name] = chain
                     buses[b.name] = DynamixelBus(
-                        b, joints, port=chain.path, latency_timer_ms=MOCK_LATENCY_TIMER_MS, **opts
+                        b,
+                        joints,
+                        port=chain.path,
+                        latency_timer_ms=MOCK_LATENCY_TIMER_MS,
+                        **{"late_ms": MOCK_LATE_MS, **opts},
                     )
                 else:
                     from speechact.sim.mit_motors import motors_for_robot
@@ -324,7 +332,14 @@ class RobotSink:
         self.controllers.clear()
 
     def write(self, frame: MotionFrame) -> None:
-        """Queue a frame for the retarget thread (never blocks; a full queue drops the oldest)."""
+        """Queue a frame for the retarget thread (never blocks; a full queue drops the oldest).
+
+        Raises ``SinkFailed`` once a bus's control loop has ended on its own (the port gave up,
+        the loop failed): streaming on would drive nothing while looking fine.
+        """
+        for name, c in self.controllers.items():
+            if c.started and not c.running and c.error:
+                raise SinkFailed(f"bus {name!r}: {c.error}")
         with self._lock:
             if len(self._inbox) == self._inbox.maxlen:
                 self.frames_dropped += 1
@@ -379,6 +394,11 @@ class RobotSink:
                     ctrl.push(frame.t_s, q[self._index[bname]], arrival, frame.origin_s)
 
     # ----------------------------------------------------------------- state
+    def take_messages(self) -> list[str]:
+        """Operator messages from every bus since the last call (faults, recoveries, the loss of
+        a port, reconnect attempts, the give-up, an unconfirmed torque-off)."""
+        return [m for c in self.controllers.values() for m in c.take_messages()]
+
     def last_command_rad(self) -> dict[str, float] | None:
         """The latest command sent to the buses (after safety), {joint: rad}; None before the first."""
         out: dict[str, float] = {}
@@ -400,9 +420,12 @@ class RobotSink:
         with self._lock:
             retarget_s = list(self._retarget_s)
         faults: dict[str, int] = {}
+        recoveries: dict[str, int] = {}
         for s in per.values():
             for k, v in s["faults"].items():
                 faults[k] = faults.get(k, 0) + v
+            for k, v in s["recoveries"].items():
+                recoveries[k] = recoveries.get(k, 0) + v
         lat = [x for c in self.controllers.values() for x in c.latencies_s()]
         top = {
             "bus_writes": sum(s["bus_writes"] for s in per.values()),
@@ -410,6 +433,8 @@ class RobotSink:
             "clamped": sum(s["clamped"] for s in per.values()),
             "limit_violations": sum(s["limit_violations"] for s in per.values()),
             "faults": faults,
+            "recoveries": recoveries,
+            "torque_off": all(s["torque_off"] for s in per.values()) if per else None,
             "latency_ms": _pct_ms(lat),
         }
         return {
@@ -431,15 +456,21 @@ class RobotSink:
         phases = "/".join(sorted({s["phase"] for s in per.values()}))
         lat = top["latency_ms"]["p50"]
         lat_s = f"{lat:.0f}ms" if lat is not None else "-"
+        hz = min(s["recent_hz"] for s in per.values())
         bad = [
             f"{j}={h}"
             for s in per.values()
-            if s["phase"] != "done"
+            if s["phase"] != "done" and not s["link"]
             for j, h in s["health"].items()
             if h != "ok"
         ]
         nf = sum(top["faults"].values())
-        line = f"robot {phases} {top['bus_hz']:.0f}Hz lat {lat_s} clamp {top['clamped']} faults {nf}"
+        line = f"robot {phases} {hz:.0f}Hz lat {lat_s} clamp {top['clamped']} faults {nf}"
+        for name, s in per.items():  # a lost port or a stopped loop outranks everything else
+            if s["link"]:
+                line += f" [{name}: {s['link']}]"
+            elif not s["running"] and s["error"]:
+                line += f" [{name}: STOPPED: {s['error'][:60]}]"
         if bad:
             line += " [" + ", ".join(bad[:3]) + (" ..." if len(bad) > 3 else "") + "]"
         return line

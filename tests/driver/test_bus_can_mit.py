@@ -73,7 +73,7 @@ def test_silent_motor_timeout_then_recovery(rig):
     assert bank.motors[5].p_rad == pytest.approx(-0.1, abs=0.02)  # the others keep moving
     bank.set_fault("silent", 6, False)
     assert _run(bus, 1.5, until=lambda: bus.health()["r_shoulder_roll"] == "ok")
-    assert bus.fault_counts.get("recovered") == 1
+    assert bus.recovery_counts.get("recovered") == 1 and "recovered" not in bus.fault_counts
 
 
 @pytest.mark.parametrize("fault, name", [("overheat", "mos_overheat"), ("overload", "overload")])
@@ -115,7 +115,7 @@ def test_bus_going_quiet_reconnects(rig):
     assert _run(bus, 2.0, until=lambda: not bus.connected)
     bank.restore()
     assert _run(bus, 2.0, until=lambda: bus.connected and set(bus.health().values()) == {"ok"})
-    assert bus.fault_counts.get("disconnect") == 1 and bus.fault_counts.get("reconnect") == 1
+    assert bus.fault_counts.get("disconnect") == 1 and bus.recovery_counts.get("reconnect") == 1
     _run(bus, 0.8, {n: 0.25 for n in bus.joint_names})
     assert bank.motors[1].p_rad == pytest.approx(0.25, abs=0.02)
 
@@ -125,7 +125,7 @@ def test_interface_error_reconnects(rig):
     bus.open()
     bus.set_torque(True)
     bus.raw_bus().shutdown()  # the interface goes away under the driver
-    assert _run(bus, 2.0, until=lambda: bus.fault_counts.get("reconnect") == 1)
+    assert _run(bus, 2.0, until=lambda: bus.recovery_counts.get("reconnect") == 1)
     assert "CanOperationError" in [e for e in bus.take_events() if e.kind == "disconnect"][0].message
 
 

@@ -99,9 +99,9 @@ def test_mock_bus_serves_a_chain_that_another_process_can_scan(capsys):
         assert main(["bus", "scan", "--bus", f"dynamixel:{path}", "--latency-ms", "4"]) == 0
         assert "found 14 servo(s)" in capsys.readouterr().out
     finally:
-        proc.terminate()  # SIGTERM: the mock stops cleanly
+        proc.terminate()  # SIGTERM: the mock stops cleanly, and says it was a signal (128 + 15)
         out, err = proc.communicate(timeout=15)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 143, err
     assert not os.path.exists(path)  # the pty link is gone once the mock stops
 
 
@@ -120,7 +120,7 @@ def test_mock_bus_serves_mit_motors_over_udp_multicast():
         bus.close()
         proc.terminate()
         proc.communicate(timeout=15)
-    assert proc.returncode == 0
+    assert proc.returncode == 143
 
 
 def test_mock_bus_preview_writes_a_png(tmp_path, capsys):

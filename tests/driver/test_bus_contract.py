@@ -94,6 +94,17 @@ def _hold(bus, positions: dict[str, float], seconds: float, hz: float = 100.0) -
         time.sleep(1.0 / hz)
 
 
+def _read_all(bus, names, tries: int = 3) -> dict[str, float]:
+    """Present positions of every joint: a reply that misses its round on a loaded host (it is
+    counted as late) is picked up by the next read."""
+    got: dict[str, float] = {}
+    for _ in range(tries):
+        got.update(bus.read_positions())
+        if set(names) <= set(got):
+            break
+    return got
+
+
 def test_open_reads_every_joint(case):
     bus, _, robot = case
     bus.open()
@@ -111,7 +122,7 @@ def test_torque_on_holds_the_present_position(case):
     before = bus.read_positions()
     bus.set_torque(True)
     _hold(bus, before, 0.4)
-    after = bus.read_positions()
+    after = _read_all(bus, robot.joint_names)
     for n in robot.joint_names:
         assert after[n] == pytest.approx(before[n], abs=0.03), n
 
@@ -126,7 +137,7 @@ def test_written_goals_are_reached(case):
         step = 0.1 if start[j.name] + 0.1 <= j.max_rad else -0.1
         goal[j.name] = start[j.name] + step
     _hold(bus, goal, 1.2)
-    got = bus.read_positions()
+    got = _read_all(bus, robot.joint_names)
     for n in robot.joint_names:
         assert got[n] == pytest.approx(goal[n], abs=0.03), n
     assert not {k: v for k, v in bus.fault_counts.items() if k != "late"}

@@ -167,7 +167,8 @@ def test_port_vanishing_reconnects_and_clears_the_tripped_watchdog(rig):
     chain.restore()
     assert _tick_until(bus, lambda: bus.connected and set(bus.health().values()) == {"ok"})
     counts = bus.fault_counts
-    assert counts.get("disconnect") == 1 and counts.get("reconnect") == 1
+    assert counts.get("disconnect") == 1 and bus.recovery_counts.get("reconnect") == 1
+    assert "reconnect" not in counts  # a recovery is not a fault
     assert chain.register(1, "bus_watchdog") == 5 and all(chain.torque().values())
     assert _tick_until(
         bus, lambda: abs(chain.positions_rad()[1] - 0.1) < 0.01, goals={n: 0.1 for n in bus.joint_names}

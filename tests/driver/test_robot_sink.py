@@ -142,7 +142,7 @@ def test_dynamixel_faults_are_survived_and_recovered():
     stats, sink, chain, sampler, t0 = _stream(DXL, 3.8, faults=faults)
     f = stats["faults"]
     assert f.get("timeout", 0) >= 1 and f.get("overload") == 1 and f.get("crc", 0) >= 1
-    assert f.get("recovered", 0) >= 3, f
+    assert stats["recoveries"].get("recovered", 0) >= 3 and "recovered" not in f, stats["recoveries"]
     assert stats["limit_violations"] == 0 and stats["close_errors"] == []
     _check_wire(robot, chain, period_s=0.01)
     _check_tracking(robot, sampler, t0 + 1.5, t0 + 2.2, ["r_elbow", "neck_tilt"])  # the others kept moving
@@ -153,7 +153,7 @@ def test_dynamixel_faults_are_survived_and_recovered():
 def test_dynamixel_port_vanishing_mid_stream_reconnects():
     robot = load_robot(DXL)
     stats, sink, chain, sampler, t0 = _stream(DXL, 3.2, faults="vanish@1.6-1.9")
-    assert stats["faults"].get("disconnect") == 1 and stats["faults"].get("reconnect") == 1
+    assert stats["faults"].get("disconnect") == 1 and stats["recoveries"].get("reconnect") == 1
     assert stats["limit_violations"] == 0 and stats["close_errors"] == []
     _check_tracking(robot, sampler, t0 + 2.5, t0 + 3.2, ["l_elbow"])
     _check_end_state(robot, chain)
@@ -177,8 +177,8 @@ def test_can_faults_are_survived_and_recovered():
     stats, sink, bank, sampler, t0 = _stream(CAN, 3.8, faults=faults)
     f = stats["faults"]
     assert f.get("timeout", 0) >= 1 and f.get("mos_overheat") == 1, f
-    assert f.get("disconnect") == 1 and f.get("reconnect") == 1, f
-    assert f.get("recovered", 0) >= 2, f
+    assert f.get("disconnect") == 1 and stats["recoveries"].get("reconnect") == 1, stats["recoveries"]
+    assert stats["recoveries"].get("recovered", 0) >= 2, stats["recoveries"]
     assert stats["limit_violations"] == 0 and stats["close_errors"] == []
     _check_wire(robot, bank, period_s=1 / 200)
     _check_tracking(robot, sampler, t0 + 1.4, t0 + 1.9, ["r_elbow"])
