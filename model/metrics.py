@@ -1,4 +1,6 @@
-"""Motion metrics of the SpeechAct paper (§4.1): FID_k, BeatAlign, Div-in, Div-out, LVD, LD.
+"""Motion metrics of the SpeechAct paper (§4.1): FID_k, BeatAlign, Div-in, Div-out, LVD, LD; and
+the believable-motion measures of issue #11: log-kinetic FID, speech / non-speech speed, idle
+speed, wrist acceleration, code-window boundary jerk, longest freeze during speech.
 
 NumPy and SciPy only; librosa is imported inside :func:`audio_onsets_s` (onset detection).
 Every constant a metric depends on is a module-level name, documented where it is used, and
@@ -59,6 +61,28 @@ DIV_OUT_MAX_PAIRS = 4000  # more clip pairs than this: a seeded uniform sample o
 MOUTH_LANDMARKS = tuple(range(31, 51))
 FRONTAL_CONTOUR_BIN = 0
 TRANSLATION_REMOVED = True
+# --- believable motion (issue #11): log-kinetic FID, speech / non-speech speed, smoothness ---
+# The joints these measures watch: the head and the two arms' elbows and wrists.
+HEAD_ARM_JOINTS: tuple[str, ...] = ("Head", "L_Elbow", "R_Elbow", "L_Wrist", "R_Wrist")
+HEAD_ARM_INDEX = np.array([layout.JOINT_INDEX[n] for n in HEAD_ARM_JOINTS])
+WRIST_INDEX = np.array([layout.JOINT_INDEX[n] for n in ("L_Wrist", "R_Wrist")])
+# Log-kinetic FID: windows of 2 s every 0.5 s; per joint log(x + floor) of three kinetic means.
+# The floor (the same number in each feature's SI unit, (m/s)^2 and m^2/s^3) keeps a still
+# joint finite (log 0); with 0.01 the measure reproduces the issue's reference points (the
+# held-out tails of the two shipped takes against the rest: 5.6 and 9.3; one pose held still:
+# 136; the issue: 5.5-10.3 and 137). It also means that joint motion much slower than ~0.1 m/s
+# (the head's vertical motion is mostly that) counts about as "still".
+LOG_KINETIC_WINDOW_S = 2.0
+LOG_KINETIC_HOP_S = 0.5
+LOG_KINETIC_FLOOR = 1e-2
+# Speech / non-speech: a frame is speech when the VAD (speechact.model.vad) gives at least
+# its threshold; in a non-speech stretch the first second is settling time and not scored.
+SETTLE_S = 1.0
+# A frame is frozen when the head + elbow + wrist speeds add up to less than this: the issue's
+# floor for "alive, not frozen" idle motion (0.015 m/s summed).
+FREEZE_SPEED_M_S = 0.015
+# Code windows of w_m = 4 frames start at frame 0 (the bundled model's and the paper's w_m).
+CODE_WINDOW_FRAMES = 4
 
 
 def metric_constants() -> dict:
@@ -77,6 +101,13 @@ def metric_constants() -> dict:
         "audio_sample_rate_hz": AUDIO_SAMPLE_RATE_HZ,
         "upper_body_joints": list(UPPER_BODY_JOINTS),
         "div_out_max_pairs": DIV_OUT_MAX_PAIRS,
+        "head_arm_joints": list(HEAD_ARM_JOINTS),
+        "log_kinetic_window_s": LOG_KINETIC_WINDOW_S,
+        "log_kinetic_hop_s": LOG_KINETIC_HOP_S,
+        "log_kinetic_floor": LOG_KINETIC_FLOOR,
+        "settle_s": SETTLE_S,
+        "freeze_speed_m_s": FREEZE_SPEED_M_S,
+        "code_window_frames": CODE_WINDOW_FRAMES,
     }
 
 
@@ -499,3 +530,161 @@ def face_metrics(
         "ld_unit": "parameter units (L2 over 103 values)",
         "lvd_unit": "parameter units per s",
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Believable motion (issue #11)
+
+
+def _head_arm(joints: np.ndarray, name: str = "joints", min_frames: int = 3) -> np.ndarray:
+    """(T, 5, 3): the head, elbows and wrists of (T, 55, 3) SMPL-X joints."""
+    x = _check_joints(joints, name, min_frames)
+    if x.shape[1] != layout.NUM_JOINTS:
+        raise ValueError(f"{name} must have the {layout.NUM_JOINTS} SMPL-X joints, got {x.shape[1]}")
+    return x[:, HEAD_ARM_INDEX]
+
+
+def central_velocity_acceleration(x: np.ndarray, fps: float = MOTION_FPS) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration at the inner frames t = 1 .. T-2 of (T, J, 3) positions:
+    v_t = (x_{t+1} - x_{t-1}) fps / 2 (m/s), a_t = (x_{t+1} - 2 x_t + x_{t-1}) fps^2 (m/s^2)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] < 3:
+        raise ValueError(f"velocity and acceleration need at least 3 frames, got {x.shape[0]}")
+    v = (x[2:] - x[:-2]) * (fps / 2.0)  # (T-2, J, 3)
+    a = (x[2:] - 2.0 * x[1:-1] + x[:-2]) * fps**2  # (T-2, J, 3)
+    return v, a
+
+
+def log_kinetic_features(window: np.ndarray, fps: float = MOTION_FPS) -> np.ndarray:
+    """Log-kinetic features of one window of (W, J, 3) joint positions: (3 J,), joint-major.
+
+    With v_t, a_t of :func:`central_velocity_acceleration` (the window's inner frames), per
+    joint: log(mean_t |v_t,horizontal|^2 + floor) (x-z plane), log(mean_t v_t,y^2 + floor),
+    log(mean_t |a_t| |v_t| + floor), ``floor = LOG_KINETIC_FLOOR``. No 1/2 and no mass: a
+    constant factor is a shift of the log, which the real set's z-scoring removes.
+    """
+    v, a = central_velocity_acceleration(window, fps)
+    horizontal = [i for i in range(3) if i != UP_AXIS]
+    ke_h = (v[..., horizontal] ** 2).sum(-1).mean(0)  # (J,) (m/s)^2
+    ke_v = (v[..., UP_AXIS] ** 2).mean(0)  # (J,) (m/s)^2
+    power = (np.linalg.norm(a, axis=-1) * np.linalg.norm(v, axis=-1)).mean(0)  # (J,) m^2/s^3
+    return np.log(np.stack([ke_h, ke_v, power], axis=1) + LOG_KINETIC_FLOOR).reshape(-1)
+
+
+def log_kinetic_window_features(
+    joints: np.ndarray,
+    fps: float = MOTION_FPS,
+    window_s: float = LOG_KINETIC_WINDOW_S,
+    hop_s: float = LOG_KINETIC_HOP_S,
+) -> np.ndarray:
+    """(N, 15): :func:`log_kinetic_features` of the head, elbows and wrists of (T, 55, 3) joints
+    for every window of ``window_s`` every ``hop_s`` (a partial tail is dropped; N may be 0)."""
+    x = _head_arm(joints, min_frames=1)
+    wins = windows(x.shape[0], int(round(window_s * fps)), int(round(hop_s * fps)))
+    if not wins:
+        return np.zeros((0, 3 * len(HEAD_ARM_JOINTS)))
+    return np.stack([log_kinetic_features(x[w], fps) for w in wins])
+
+
+def log_kinetic_fid(real: np.ndarray, generated: np.ndarray) -> float:
+    """Fréchet distance of log-kinetic window features (N, 15) and (M, 15), z-scored by the real
+    set (:func:`fid_k` with ``normalize=True``)."""
+    return fid_k(real, generated, normalize=True)
+
+
+def summed_speed(joints: np.ndarray, fps: float = MOTION_FPS) -> np.ndarray:
+    """(T,) m/s: the speeds of the head, both elbows and both wrists added up (central
+    differences inside, one-sided at the ends, as :func:`joint_speed`)."""
+    return joint_speed(_head_arm(joints, min_frames=2), fps).sum(1)
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of True in a 1-D mask as (start, stop) frame pairs, stop exclusive."""
+    m = np.asarray(mask, dtype=bool).reshape(-1)
+    edges = np.diff(np.concatenate([[0], m.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
+def speech_activity_speeds(
+    speed: np.ndarray, speech: np.ndarray, fps: float = MOTION_FPS, settle_s: float = SETTLE_S
+) -> dict:
+    """Mean summed speed in speech and in non-speech, the first ``settle_s`` of each non-speech
+    stretch left out. ``speed`` (T,) m/s, ``speech`` (T,) bool (the VAD's decision per frame).
+
+    Returns ``speech_speed_m_s`` (mean over speech frames), ``idle_speed_m_s`` (mean over the
+    settled non-speech frames), ``nonspeech_to_speech_speed_ratio`` (idle / speech: the issue
+    wants <= 1/3), ``idle_stretches`` (how many non-speech stretches last longer than the
+    settling), ``idle_speed_max_stretch_m_s`` and ``idle_speed_min_stretch_m_s`` (the mean of
+    the liveliest and of the stillest settled stretch) and the frame counts. A value that has no
+    frames to average is None.
+    """
+    v = np.asarray(speed, dtype=np.float64).reshape(-1)
+    sp = np.asarray(speech, dtype=bool).reshape(-1)
+    if v.shape != sp.shape:
+        raise ValueError(f"speed and speech must be one length, got {v.shape} and {sp.shape}")
+    settle = int(round(settle_s * fps))
+    idle = np.zeros_like(sp)
+    stretch_means = []
+    for a, b in runs(~sp):
+        if b - a > settle:
+            idle[a + settle : b] = True
+            stretch_means.append(float(v[a + settle : b].mean()))
+    speech_mean = float(v[sp].mean()) if sp.any() else None
+    idle_mean = float(v[idle].mean()) if idle.any() else None
+    ratio = None
+    if speech_mean is not None and idle_mean is not None and speech_mean > 0:
+        ratio = idle_mean / speech_mean
+    return {
+        "speech_speed_m_s": speech_mean,
+        "idle_speed_m_s": idle_mean,
+        "nonspeech_to_speech_speed_ratio": ratio,
+        "idle_stretches": len(stretch_means),
+        "idle_speed_max_stretch_m_s": max(stretch_means) if stretch_means else None,
+        "idle_speed_min_stretch_m_s": min(stretch_means) if stretch_means else None,
+        "speech_frames": int(sp.sum()),
+        "idle_frames": int(idle.sum()),
+    }
+
+
+def longest_freeze_s(
+    speed: np.ndarray, speech: np.ndarray, fps: float = MOTION_FPS, threshold_m_s: float = FREEZE_SPEED_M_S
+) -> float:
+    """Longest run (s) of consecutive speech frames whose summed speed is below the threshold."""
+    v = np.asarray(speed, dtype=np.float64).reshape(-1)
+    sp = np.asarray(speech, dtype=bool).reshape(-1)
+    if v.shape != sp.shape:
+        raise ValueError(f"speed and speech must be one length, got {v.shape} and {sp.shape}")
+    frozen = runs(sp & (v < threshold_m_s))
+    return max((b - a for a, b in frozen), default=0) / fps
+
+
+def wrist_acceleration_m_s2(joints: np.ndarray, fps: float = MOTION_FPS) -> float:
+    """Mean |a| (m/s^2) of both wrists over the inner frames (:func:`central_velocity_acceleration`)."""
+    x = _check_joints(joints, min_frames=3)
+    if x.shape[1] != layout.NUM_JOINTS:
+        raise ValueError(f"joints must have the {layout.NUM_JOINTS} SMPL-X joints, got {x.shape[1]}")
+    _, a = central_velocity_acceleration(x[:, WRIST_INDEX], fps)
+    return float(np.linalg.norm(a, axis=-1).mean())
+
+
+def boundary_jerk_ratio(
+    joints: np.ndarray, fps: float = MOTION_FPS, window_frames: int = CODE_WINDOW_FRAMES
+) -> dict:
+    """Acceleration at code-window boundaries against inside the windows.
+
+    Code window k holds frames [k w, (k + 1) w). The second difference a_t (frames t-1, t, t+1)
+    straddles a boundary when t is a window's first or last frame (t mod w in {0, w-1}); the
+    others (t mod w in 1 .. w-2) see one window only. Returns ``boundary_acc_m_s2`` and
+    ``inside_acc_m_s2`` (mean |a| over the head, elbows and wrists at those frames, inner frames
+    only) and ``ratio`` = boundary / inside (about 1 for motion that ignores the windows; a
+    jump at every boundary makes it large). Needs w >= 3.
+    """
+    if window_frames < 3:
+        raise ValueError(f"window_frames must be >= 3 (a frame inside the window), got {window_frames}")
+    x = _head_arm(joints, min_frames=window_frames + 2)
+    _, a = central_velocity_acceleration(x, fps)
+    mag = np.linalg.norm(a, axis=-1).mean(1)  # (T-2,) at frames t = 1 .. T-2
+    phase = np.arange(1, x.shape[0] - 1) % window_frames
+    at_boundary = (phase == 0) | (phase == window_frames - 1)
+    b, i = float(mag[at_boundary].mean()), float(mag[~at_boundary].mean())
+    return {"boundary_acc_m_s2": b, "inside_acc_m_s2": i, "ratio": b / i if i > 0 else None}

@@ -300,3 +300,153 @@ def test_real_beat_align_prefers_own_audio_on_10s_slices(real):
         own = metrics.beat_align(j, audio)["score"]
         assert own > metrics.beat_align(j, other)["score"], name
         assert own > metrics.beat_align(j, audio[::-1].copy())["score"], name
+
+
+# --- believable motion (issue #11) -------------------------------------------------------------
+
+HEAD_ARM = [layout.JOINT_INDEX[n] for n in metrics.HEAD_ARM_JOINTS]
+FLOOR = metrics.LOG_KINETIC_FLOOR
+
+
+def head_arm_motion(t: int, fill) -> np.ndarray:
+    """(t, 55, 3) joints, zero except the head, elbows and wrists, which get ``fill(frames)``."""
+    x = np.zeros((t, layout.NUM_JOINTS, 3))
+    x[:, HEAD_ARM] = fill(np.arange(t))[:, None, :]
+    return x
+
+
+def test_log_kinetic_features_by_hand():
+    # one joint, 1 fps, y = 0, 1, 3, 6. Inner frames 1, 2: v = (3 - 0) / 2 = 1.5, (6 - 1) / 2 = 2.5;
+    # a = 3 - 2 + 0 = 1, 6 - 6 + 1 = 1. KE_h = 0, KE_v = (2.25 + 6.25) / 2 = 4.25, |a||v| = 2.
+    x = np.zeros((4, 1, 3))
+    x[:, 0, 1] = [0.0, 1.0, 3.0, 6.0]
+    np.testing.assert_allclose(
+        metrics.log_kinetic_features(x, fps=1.0), np.log([0.0 + FLOOR, 4.25 + FLOOR, 2.0 + FLOOR])
+    )
+    # constant horizontal velocity (0.3, 0, 0.4) m/s at 30 fps: KE_h = 0.25, KE_v = 0, no acceleration
+    t = np.arange(10) / FPS
+    y = np.zeros((10, 1, 3))
+    y[:, 0, 0], y[:, 0, 2] = 0.3 * t, 0.4 * t
+    np.testing.assert_allclose(metrics.log_kinetic_features(y), np.log([0.25 + FLOOR, FLOOR, FLOOR]))
+
+
+def test_log_kinetic_windows_count_and_joints():
+    x = head_arm_motion(120, lambda n: np.stack([np.sin(n / 5.0), 0 * n, 0 * n], 1))
+    f = metrics.log_kinetic_window_features(x)
+    assert f.shape == (5, 15)  # 2 s windows every 0.5 s in 4 s: starts 0, 15, 30, 45, 60
+    assert metrics.log_kinetic_window_features(x[:59]).shape == (0, 15)
+    # only the head, elbows and wrists count: moving any other joint changes nothing
+    other = x.copy()
+    other[:, layout.JOINT_INDEX["Pelvis"], 1] = np.arange(120) * 0.1
+    np.testing.assert_array_equal(metrics.log_kinetic_window_features(other), f)
+    with pytest.raises(ValueError, match="55"):
+        metrics.log_kinetic_window_features(np.zeros((60, 5, 3)))
+
+
+@pytest.fixture(scope="module")
+def takes_head_arm():
+    """Head-arm joints of the two whole shipped takes, translation removed, split as the bundled
+    model's training was: the last 20 % of each take held out (model.data.beat2)."""
+    body = load_body_model()
+    out = {}
+    for name in ("2_scott_0_1_1", "2_scott_0_2_2"):
+        z = np.load(TAKE1.parent / f"{name}_body.npz")
+        poses = np.zeros((z["poses"].shape[0], layout.POSE_DIM))
+        poses[:, :66] = z["poses"]
+        j = np.asarray(body.joints(poses, np.zeros((poses.shape[0], 3)), z["betas"]), np.float64)
+        cut = int(round(j.shape[0] * 0.8))
+        out[name] = (j[:cut], j[cut:])
+    return out
+
+
+def test_log_kinetic_fid_reproduces_the_issue_reference_points(takes_head_arm):
+    # The issue: real takes of one speaker against each other score about 5.5-10.3, one pose held
+    # still 137. Here: the held-out tail of each take against the training parts of both (the
+    # bundled model's split) gives 5.6 and 9.3, the tails' mean pose 136.4. The tolerance is the
+    # spread over three common difference estimators with the same floor (central, np.gradient,
+    # backward: 5.2-5.6, 9.2-9.4, 129-138), which the issue does not fix.
+    train = np.concatenate([metrics.log_kinetic_window_features(a) for a, _ in takes_head_arm.values()])
+    tails = [b for _, b in takes_head_arm.values()]
+    fids = [metrics.log_kinetic_fid(train, metrics.log_kinetic_window_features(b)) for b in tails]
+    assert 5.0 < fids[0] < 6.2 and 8.6 < fids[1] < 10.3, fids
+    held = np.repeat(np.concatenate(tails).mean(0, keepdims=True), tails[0].shape[0], axis=0)
+    mean_pose = metrics.log_kinetic_fid(train, metrics.log_kinetic_window_features(held))
+    assert 125.0 < mean_pose < 150.0, mean_pose
+    assert metrics.log_kinetic_fid(train, train) < 1e-6
+
+
+def test_summed_speed_by_hand():
+    # every head/arm joint moves at (0.3, 0.4, 0) m/s = 0.5 m/s: summed over 5 joints, 2.5 m/s
+    x = head_arm_motion(20, lambda n: np.stack([0.3 * n / FPS, 0.4 * n / FPS, 0 * n], 1))
+    np.testing.assert_allclose(metrics.summed_speed(x), 2.5)
+
+
+def test_speech_activity_speeds_by_hand():
+    speed = np.concatenate([np.full(30, 1.0), np.full(30, 0.9), np.full(30, 0.1), np.full(30, 2.0)])
+    speech = np.concatenate([np.ones(30), np.zeros(60), np.ones(30)]).astype(bool)
+    r = metrics.speech_activity_speeds(speed, speech)
+    # speech: 30 frames at 1.0, 30 at 2.0 -> 1.5; non-speech: 60 frames, the first 30 settle -> 0.1
+    assert r["speech_speed_m_s"] == pytest.approx(1.5)
+    assert r["idle_speed_m_s"] == pytest.approx(0.1)
+    assert r["nonspeech_to_speech_speed_ratio"] == pytest.approx(0.1 / 1.5)
+    assert r["idle_stretches"] == 1 and r["idle_frames"] == 30 and r["speech_frames"] == 60
+    # a pause no longer than the settling time is not scored at all
+    short = speech.copy()
+    short[30:60] = True
+    r = metrics.speech_activity_speeds(speed, short)
+    assert (
+        r["idle_stretches"] == 0
+        and r["idle_speed_m_s"] is None
+        and r["nonspeech_to_speech_speed_ratio"] is None
+    )
+    # two stretches: the liveliest and the stillest are reported
+    s2 = np.concatenate([np.zeros(45), np.ones(10), np.zeros(45)]).astype(bool)
+    v2 = np.concatenate([np.full(55, 0.2), np.full(45, 0.05)])
+    r = metrics.speech_activity_speeds(v2, s2)
+    assert r["idle_speed_max_stretch_m_s"] == pytest.approx(0.2)
+    assert r["idle_speed_min_stretch_m_s"] == pytest.approx(0.05)
+    assert r["idle_speed_m_s"] == pytest.approx((15 * 0.2 + 15 * 0.05) / 30)
+
+
+def test_longest_freeze_counts_only_speech():
+    speed = np.full(200, 1.0)
+    speed[10:55] = 0.001  # 45 frames still while speaking
+    speed[100:190] = 0.0  # 90 still frames, but in non-speech
+    speech = np.ones(200, bool)
+    speech[100:190] = False
+    assert metrics.longest_freeze_s(speed, speech) == pytest.approx(45 / FPS)
+    assert metrics.longest_freeze_s(np.ones(200), speech) == 0.0
+    assert metrics.longest_freeze_s(np.full(200, 0.014), speech) == pytest.approx(100 / FPS)  # < 0.015
+
+
+def test_wrist_acceleration_by_hand():
+    # wrists accelerate upwards at 2 m/s^2 (y = t^2), everything else still
+    x = np.zeros((30, layout.NUM_JOINTS, 3))
+    t = np.arange(30) / FPS
+    for w in ("L_Wrist", "R_Wrist"):
+        x[:, layout.JOINT_INDEX[w], 1] = t**2
+    assert metrics.wrist_acceleration_m_s2(x) == pytest.approx(2.0)
+
+
+def test_boundary_jerk_ratio_by_hand():
+    # constant acceleration 1 m/s^2 upwards plus a step of h at every code-window start (frame 4k):
+    # the second difference of the steps is +h at frame 4k-1, -h at 4k, 0 inside; so at the
+    # boundary |a| = sqrt(1 + (h fps^2)^2), inside 1.
+    h = 0.001
+
+    def fill(n):
+        return np.stack([h * (n // 4), 0.5 * (n / FPS) ** 2, 0 * n], 1)
+
+    r = metrics.boundary_jerk_ratio(head_arm_motion(80, fill))
+    assert r["inside_acc_m_s2"] == pytest.approx(1.0)
+    assert r["boundary_acc_m_s2"] == pytest.approx(np.hypot(1.0, h * FPS**2))
+    assert r["ratio"] == pytest.approx(np.hypot(1.0, h * FPS**2))
+    smooth = metrics.boundary_jerk_ratio(
+        head_arm_motion(80, lambda n: np.stack([0 * n, 0.5 * (n / FPS) ** 2, 0 * n], 1))
+    )
+    assert smooth["ratio"] == pytest.approx(1.0)
+
+
+def test_real_motion_has_no_code_window_boundaries(real):
+    for j, _ in real.values():
+        assert 0.85 < metrics.boundary_jerk_ratio(j)["ratio"] < 1.15
