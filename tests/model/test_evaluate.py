@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from speechact.model import evaluate, metrics
+from speechact.model.body.models import load_body_model
 from speechact.model.data.motion import load_motion_npz, load_wav_16k
 from speechact.model.errors import InputError, NotBuiltError
 from tests.conftest import TAKE1, TAKE2
@@ -147,3 +148,145 @@ def test_dataset_mode_rejects_what_a_generator_should_not_return(flat_data):
         evaluate.evaluate_dataset(
             flat_data, generate=lambda a, s: {"poses": np.full((30, 165), np.nan)}, clip_s=1.0, progress=False
         )
+
+
+# --- believable motion (issue #11) -------------------------------------------------------------
+
+
+def test_clip_report_has_the_motion_measures_in_every_row(clip_report):
+    report, _ = clip_report
+    rows = report["rows"]
+    for k in evaluate.ROWS:
+        for m in evaluate.MOTION_KEYS:
+            assert m in rows[k], (k, m)
+    floor, mean = rows["ground_truth"], rows["mean_pose"]
+    assert floor["fid_lk"] < 1e-6 and floor["wrist_acc_ratio"] == pytest.approx(1.0)
+    assert 0.85 < floor["boundary_jerk_ratio"] < 1.15
+    assert floor["speech_speed_m_s"] > 0.7 and floor["longest_freeze_s"] == 0.0
+    # one pose held still: no speed, frozen for the whole of the longest run of speech
+    assert mean["speech_speed_m_s"] == 0.0 and mean["wrist_acc_ratio"] == 0.0
+    assert mean["fid_lk"] > 100.0 and mean["longest_freeze_s"] > 1.0
+    assert rows["generated"]["fid_lk"] > 10.0  # another take's motion for this audio
+    assert report["speech"]["threshold"] == 0.5 and 0.8 < report["speech"]["speech_fraction"] < 1.0
+    assert report["real_reference"] == "ground truth"
+    table = evaluate.format_table(evaluate.to_jsonable(report))
+    assert "FID_lk" in table and "freeze s" in table
+
+
+def test_motion_measures_pool_clips_by_hand():
+    # clip A: every head/arm joint at 0.2 m/s (summed 1.0), all speech; clip B: summed 0.1 m/s,
+    # 60 frames of non-speech (the first 30 settle). Pooled: speech 1.0, idle 0.1, ratio 0.1.
+    def moving(frames: int, v: float) -> np.ndarray:
+        x = np.zeros((frames, 55, 3))
+        x[:, metrics.HEAD_ARM_INDEX, 0] = (v * np.arange(frames) / 30.0)[:, None]
+        return x
+
+    a, b = moving(90, 0.2), moving(60, 0.02)
+    r = evaluate.motion_measures([(a, np.ones(90, bool)), (b, np.zeros(60, bool))], None)
+    assert r["speech_speed_m_s"] == pytest.approx(1.0) and r["idle_speed_m_s"] == pytest.approx(0.1)
+    assert r["nonspeech_to_speech_speed_ratio"] == pytest.approx(0.1)
+    assert r["idle_frames"] == 30 and r["speech_frames"] == 90 and r["idle_stretches"] == 1
+    assert r["fid_lk"] is None and r["wrist_acc_ratio"] is None  # no real motion to compare with
+    assert r["wrist_acc_m_s2"] == pytest.approx(0.0, abs=1e-9) and r["longest_freeze_s"] == 0.0
+    # against a reference whose wrists accelerate at 2 m/s^2: ratio 0
+    ref = evaluate.RealReference(np.random.default_rng(0).normal(size=(20, 15)), 2.0, "test")
+    r = evaluate.motion_measures([(a, np.ones(90, bool))], ref)
+    assert r["wrist_acc_ratio"] == pytest.approx(0.0, abs=1e-9) and r["fid_lk"] > 0.0
+
+
+def test_clip_without_gt_uses_a_real_reference(gt):
+    audio = load_wav_16k(TAKE1.with_suffix(".wav"))
+    other = evaluate.Motion.from_dict(load_motion_npz(TAKE2.with_suffix(".npz")), betas=gt.betas)
+    body_joints = evaluate.joints_of(load_body_model(), other)
+    ref = evaluate.RealReference.from_joints([body_joints], "take 2")
+    report, _ = evaluate.evaluate_clip(gt, audio, reference=ref)
+    row = report["rows"]["generated"]
+    assert row["fid_lk"] > 10.0 and row["wrist_acc_ratio"] > 1.0  # take 1 moves more than take 2
+    assert report["real_reference"] == "take 2"
+    bare, _ = evaluate.evaluate_clip(gt, audio)
+    assert bare["rows"]["generated"]["fid_lk"] is None
+    assert any("--real" in n for n in bare["notes"])
+
+
+def test_speech_mask_length_follows_the_clip():
+    m = evaluate.speech_mask(np.zeros(16000, np.float32), 40)  # 1 s of audio, 40 frames asked
+    assert m.shape == (40,) and not m.any()
+
+
+def test_room_noise_clip_layout_and_levels():
+    speech = load_wav_16k(TAKE1.with_suffix(".wav"))
+    clip, parts = evaluate.room_noise_clip(speech, seed=0)
+    kinds = [p["kind"] for p in parts]
+    assert kinds == [
+        "speech",
+        "digital_silence",
+        "speech",
+        "pink_-60dBFS",
+        "speech",
+        "pink_-50dBFS",
+        "speech",
+        "mains_hum_-50dBFS",
+        "speech",
+        "keyboard_clicks",
+        "speech",
+    ]
+    assert clip.shape[0] == speech.shape[0] + 5 * 4 * 16000
+    np.testing.assert_array_equal(clip, evaluate.room_noise_clip(speech, seed=0)[0])  # seeded
+
+    def cut(kind):
+        p = next(p for p in parts if p["kind"] == kind)
+        return clip[int(round(p["start_s"] * 16000)) : int(round(p["end_s"] * 16000))]
+
+    def dbfs(x):
+        return 20 * np.log10(np.sqrt(np.mean(x.astype(np.float64) ** 2)))
+
+    assert not cut("digital_silence").any()
+    assert dbfs(cut("pink_-60dBFS")) == pytest.approx(-60.0, abs=0.01)
+    assert dbfs(cut("pink_-50dBFS")) == pytest.approx(-50.0, abs=0.01)
+    assert dbfs(cut("mains_hum_-50dBFS")) == pytest.approx(-50.0, abs=0.01)
+    assert 20 * np.log10(np.abs(cut("keyboard_clicks")).max()) == pytest.approx(-20.0, abs=0.5)
+    # the speech pieces are the speech, in order
+    np.testing.assert_array_equal(np.concatenate([cut("speech")]), speech[: cut("speech").shape[0]])
+
+
+def test_pink_noise_is_pink_and_hum_is_mains():
+    x = evaluate.pink_noise(10 * 16000, -50.0, seed=2)
+    f = np.fft.rfftfreq(x.shape[0], 1 / 16000)
+    power = np.abs(np.fft.rfft(x)) ** 2
+    band = (f > 100) & (f < 4000)
+    slope = np.polyfit(np.log10(f[band]), np.log10(power[band]), 1)[0]
+    assert slope == pytest.approx(-1.0, abs=0.1)  # 1/f power: -10 dB per decade
+    h = evaluate.mains_hum(16000)
+    spec = np.abs(np.fft.rfft(h))
+    peaks = sorted(np.argsort(spec)[-5:].tolist())  # 1 Hz bins over 1 s
+    assert peaks == [50, 100, 150, 200, 250]
+
+
+def test_the_detector_tells_the_noise_clip_apart():
+    speech = load_wav_16k(TAKE1.with_suffix(".wav"))
+    clip, parts = evaluate.room_noise_clip(speech, seed=0)
+    frames = int(clip.shape[0] * 30 // 16000)
+    m = evaluate.speech_mask(clip, frames)
+    t = (np.arange(frames) + 0.5) / 30
+    in_speech = np.zeros(frames, bool)
+    for p in parts:
+        inside = (t >= p["start_s"] + 0.2) & (t < p["end_s"] - 0.2)
+        if p["kind"] == "speech":
+            in_speech |= inside  # the speech has its own pauses (0.66 s at 4.75 s): judged as a whole
+        else:
+            assert m[inside].mean() < 0.02, p
+    assert m[in_speech].mean() > 0.85
+
+
+def test_dataset_mode_has_the_motion_measures(flat_data):
+    def rest_pose(audio: np.ndarray, seed: int) -> dict:
+        frames = int(round(audio.shape[0] * 30 / 16000))
+        return {"poses": np.zeros((frames, 165)), "trans": np.zeros((frames, 3))}
+
+    report, _ = evaluate.evaluate_dataset(flat_data, generate=rest_pose, clip_s=1.0, progress=False)
+    rows = report["rows"]
+    # 1 s clips hold no 2 s window: no log-kinetic FID; the rest pose never moves
+    assert rows["generated"]["fid_lk"] is None and rows["generated"]["speech_speed_m_s"] == 0.0
+    assert rows["ground_truth"]["wrist_acc_ratio"] == pytest.approx(1.0)
+    assert rows["generated"]["wrist_acc_ratio"] == 0.0
+    assert report["real_reference"] == "ground truth" and "speech_fraction" in report["speech"]
