@@ -10,7 +10,8 @@ its last sample reached the process; ``close()`` (idempotent) and ``stats()``.
   pieces whatever ``block_ms``, so the 16 kHz samples never depend on the block size. Paced in
   real time (block i is handed out when its last sample would have arrived live) unless
   ``realtime=False``.
-- ``StdinAudioSource``: raw 16 kHz float32 little-endian PCM on a byte stream (stdin by default).
+- ``StdinAudioSource``: raw 16 kHz mono PCM on a byte stream (stdin by default), float32
+  little-endian (``f32le``, the default) or signed 16-bit little-endian (``s16le``).
 - ``MicAudioSource``: the microphone via sounddevice (PortAudio), imported only when used.
 
 Bad input raises ``InputError`` with one line naming the source and the problem: a file that
@@ -29,6 +30,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Protocol
 
@@ -48,6 +50,30 @@ CLIP_RUN_SAMPLES = 3
 BLOCK_MS_RANGE = (1000 / SAMPLE_RATE_HZ, 10000.0)
 # File pieces read per step (input frames): fixed, so resampling never depends on block_ms.
 FILE_READ_FRAMES = 8192
+
+
+@dataclass(frozen=True)
+class StdinFormat:
+    """A raw PCM sample format for stdin: numpy dtype, bytes a sample, scale to [-1, 1)."""
+
+    name: str
+    dtype: str
+    sample_bytes: int
+    scale: float
+    text: str
+
+
+STDIN_FORMATS = {
+    f.name: f
+    for f in (
+        StdinFormat("f32le", "<f4", 4, 1.0, "float32 little-endian"),
+        StdinFormat("s16le", "<i2", 2, 1.0 / 32768, "signed 16-bit little-endian"),
+    )
+}
+DEFAULT_STDIN_FORMAT = "f32le"
+# A float32 sample this far above full scale (+60 dB) is not audio: most often 16-bit PCM read
+# as float32 (a negative int16 in the high half of a pair becomes ~1e36, a small one NaN).
+STDIN_F32_MAX_ABS = 1000.0
 
 
 class ClippingWarning(UserWarning):
@@ -80,8 +106,9 @@ def block_samples(block_ms: float) -> int:
 class _Checker:
     """Rejects NaN/inf and counts clipping runs, on the raw (frames, channels) input."""
 
-    def __init__(self, name: str, rate_hz: int, channels: int) -> None:
+    def __init__(self, name: str, rate_hz: int, channels: int, *, hint: str = "") -> None:
         self.name, self.rate_hz = name, rate_hz
+        self.hint = hint  # appended to the NaN/inf message (what the input should have been)
         self.position = 0  # input frames seen
         self.clip_runs = 0
         self.clipped_samples = 0
@@ -99,6 +126,7 @@ class _Checker:
             chan = f", channel {c}" if x.shape[1] > 1 else ""
             raise InputError(
                 f"{self.name}: NaN/inf sample at {where / self.rate_hz:.3f} s (sample {where}{chan})"
+                + self.hint
             )
         clipped = np.abs(x) >= CLIP_LEVEL  # (n, C)
         if clipped.any():
@@ -275,13 +303,16 @@ class FileAudioSource:
 
 
 class StdinAudioSource:
-    """Raw 16 kHz mono float32 little-endian PCM from a byte stream (stdin by default).
+    """Raw 16 kHz mono PCM from a byte stream (stdin by default).
 
-    A block is handed out as soon as its last byte arrives. End of stream ends the source
-    (after a shorter last block); a stream that ends inside a sample, or before any sample,
-    raises ``InputError``. With a real file descriptor each wait is bounded by
-    ``idle_timeout_s`` (None: wait forever): no byte for that long raises ``InputError``.
-    The descriptor is read directly (os.read), bypassing the Python-level buffer.
+    fmt: ``"f32le"`` (float32 little-endian, the default) or ``"s16le"`` (signed 16-bit
+    little-endian, scaled by 1/32768). A block is handed out as soon as its last byte arrives.
+    End of stream ends the source (after a shorter last block); a stream that ends inside a
+    sample, or before any sample, raises ``InputError``, as do a NaN/inf sample and (f32le) a
+    sample beyond ``STDIN_F32_MAX_ABS``: each message says the format expected and how to pick
+    the other one. With a real file descriptor each wait is bounded by ``idle_timeout_s``
+    (None: wait forever): no byte for that long raises ``InputError``. The descriptor is read
+    directly (os.read), bypassing the Python-level buffer.
     """
 
     def __init__(
@@ -291,7 +322,11 @@ class StdinAudioSource:
         *,
         idle_timeout_s: float | None = 30.0,
         name: str = "stdin",
+        fmt: str = DEFAULT_STDIN_FORMAT,
     ) -> None:
+        if fmt not in STDIN_FORMATS:
+            raise InputError(f"--stdin-format must be one of {', '.join(STDIN_FORMATS)}, got {fmt!r}")
+        self.format = STDIN_FORMATS[fmt]
         self.block = block_samples(block_ms)
         self._stream = stream if stream is not None else sys.stdin.buffer
         self.name = name
@@ -300,9 +335,22 @@ class StdinAudioSource:
             self._fd: int | None = self._stream.fileno()
         except (AttributeError, OSError, ValueError):
             self._fd = None  # an in-memory stream: plain reads, they cannot block
-        self._check = _Checker(name, SAMPLE_RATE_HZ, 1)
+        self._check = _Checker(name, SAMPLE_RATE_HZ, 1, hint=self._hint())
         self._count = _Counters()
         self._closed = False
+
+    def _expected(self) -> str:
+        f = self.format
+        return f"raw {SAMPLE_RATE_HZ // 1000} kHz mono {f.text} ({f.name}) PCM"
+
+    def _hint(self) -> str:
+        """``: expected ...; for 16-bit PCM use --stdin-format s16le`` (or the reverse)."""
+        other = (
+            "for 16-bit PCM use --stdin-format s16le"
+            if self.format.name == "f32le"
+            else ("for float32 samples use --stdin-format f32le")
+        )
+        return f": expected {self._expected()}; {other}"
 
     def _read_some(self, n: int) -> bytes:
         if self._fd is None:
@@ -314,7 +362,7 @@ class StdinAudioSource:
                 if not ready:
                     raise InputError(
                         f"{self.name}: no audio bytes for {self.idle_timeout_s:g} s "
-                        f"(expected raw {SAMPLE_RATE_HZ} Hz float32 little-endian PCM)"
+                        f"(expected {self._expected()})"
                     )
             try:
                 return os.read(self._fd, n)
@@ -323,7 +371,8 @@ class StdinAudioSource:
 
     def blocks(self) -> Iterator[tuple[np.ndarray, float]]:
         """Yield (block, arrival_s) until end of stream."""
-        want = 4 * self.block
+        width = self.format.sample_bytes
+        want = width * self.block
         buf = bytearray()
         while True:
             chunk = self._read_some(want - len(buf))
@@ -333,24 +382,36 @@ class StdinAudioSource:
             if len(buf) == want:
                 yield self._emit(bytes(buf))
                 buf.clear()
-        whole = len(buf) - len(buf) % 4
+        whole = len(buf) - len(buf) % width
         if whole:
             yield self._emit(bytes(buf[:whole]))
-        if len(buf) % 4:
+        if len(buf) % width:
             raise InputError(
-                f"{self.name}: stream ended mid-sample: {len(buf) % 4} trailing byte(s) after "
-                f"{self._count.samples} samples (raw float32 PCM needs 4 bytes a sample)"
+                f"{self.name}: stream ended mid-sample: {len(buf) % width} trailing byte(s) after "
+                f"{self._count.samples} samples ({self.format.name} needs {width} bytes a sample)"
+                + self._hint()
             )
         if self._count.samples == 0:
             raise InputError(
                 f"{self.name}: no audio: the stream ended before any sample arrived "
-                f"(expected raw {SAMPLE_RATE_HZ} Hz float32 little-endian PCM)"
+                f"(expected {self._expected()})"
             )
 
     def _emit(self, data: bytes) -> tuple[np.ndarray, float]:
         arrival = time.monotonic()
-        block = np.frombuffer(data, dtype="<f4").astype(np.float32)  # (n,) native-endian copy
+        f = self.format
+        raw = np.frombuffer(data, dtype=f.dtype)  # (n,)
+        block = raw.astype(np.float32) if f.scale == 1.0 else raw.astype(np.float32) * np.float32(f.scale)
         self._check.check(block[:, None])
+        if f.name == "f32le":
+            loud = np.abs(block) > STDIN_F32_MAX_ABS
+            if loud.any():
+                i = int(np.argmax(loud))
+                where = self._count.samples + i
+                raise InputError(
+                    f"{self.name}: sample {float(block[i]):.3g} at {where / SAMPLE_RATE_HZ:.3f} s "
+                    f"(sample {where}) is {STDIN_F32_MAX_ABS:g} times full scale, not audio" + self._hint()
+                )
         self._count.add(block)
         return block, arrival
 
@@ -362,6 +423,7 @@ class StdinAudioSource:
         return {
             "kind": "stdin",
             "name": self.name,
+            "format": self.format.name,
             "clip_runs": self._check.clip_runs,
             "clipped_samples": self._check.clipped_samples,
             **self._count.as_dict(),
@@ -476,12 +538,19 @@ class MicAudioSource:
         }
 
 
-def open_audio_source(spec: str, block_ms: float = 20.0, *, realtime: bool = True) -> AudioSource:
-    """The source for ``--audio``: "mic" (the default input device), "-" (stdin) or a file path."""
+def open_audio_source(
+    spec: str, block_ms: float = 20.0, *, realtime: bool = True, stdin_format: str | None = None
+) -> AudioSource:
+    """The source for ``--audio``: "mic" (the default input device), "-" (stdin) or a file path.
+
+    stdin_format: ``--stdin-format`` (``f32le`` when None); given with anything but "-" it is an
+    error, since it would silently do nothing."""
+    if spec == "-":
+        return StdinAudioSource(block_ms, fmt=stdin_format or DEFAULT_STDIN_FORMAT)
+    if stdin_format is not None:
+        raise InputError(f"--stdin-format applies only to --audio - (stdin), not to --audio {spec}")
     if spec == "mic":
         return MicAudioSource(block_ms)
-    if spec == "-":
-        return StdinAudioSource(block_ms)
     return FileAudioSource(spec, block_ms, realtime=realtime)
 
 

@@ -118,7 +118,8 @@ class EngineSource:
 
 def engine_source_from_args(args) -> EngineSource:
     """``speechact stream --audio ...``: open the model and the audio source (errors come here,
-    before any sink opens). Reads args.audio, fast, block_ms, model, speaker, seed, temperature."""
+    before any sink opens). Reads args.audio, fast, block_ms, stdin_format, model, speaker, seed,
+    temperature."""
     from speechact.driver.audio import open_audio_source
 
     runner = open_runner(Path(args.model) if args.model else None, threads=getattr(args, "threads", 1) or 1)
@@ -129,5 +130,7 @@ def engine_source_from_args(args) -> EngineSource:
         top_k=getattr(args, "top_k", None),
         seed=args.seed,
     )
-    audio = open_audio_source(args.audio, args.block_ms, realtime=not args.fast)
+    audio = open_audio_source(
+        args.audio, args.block_ms, realtime=not args.fast, stdin_format=getattr(args, "stdin_format", None)
+    )
     return EngineSource(audio, engine)

@@ -28,6 +28,11 @@ def register(sub) -> None:
     one = src.add_mutually_exclusive_group(required=True)
     one.add_argument("--audio", metavar="mic|PATH|-", help="mic, an audio file, or - (16 kHz f32 stdin)")
     one.add_argument("--motion", metavar="REC.npz", help="replay a BEAT2-layout recording (no model)")
+    src.add_argument(
+        "--stdin-format",
+        choices=("f32le", "s16le"),
+        help="with --audio -: raw 16 kHz mono float32 (f32le, the default) or 16-bit PCM (s16le)",
+    )
     src.add_argument("--fast", action="store_true", help="do not pace files in real time")
     src.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
     src.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of stream time")

@@ -161,3 +161,81 @@ def test_open_audio_source_dash_is_stdin():
     src = open_audio_source("-", 20.0)
     assert isinstance(src, StdinAudioSource)
     src.close()
+
+
+# -- --stdin-format: 16-bit PCM, and a clear word when the bytes are not what the format says ----
+
+
+def _int16_speech(n: int = 16000) -> np.ndarray:
+    return np.round(np.clip(_speech(n), -1.0, 32767 / 32768) * 32768).astype("<i2")
+
+
+def test_s16le_over_a_pipe_is_scaled_to_full_scale(tmp_path):
+    q = _int16_speech(16000)
+    proc = _writer(_write_raw(tmp_path, q.tobytes()))
+    try:
+        src = StdinAudioSource(20.0, stream=proc.stdout, idle_timeout_s=10.0, fmt="s16le")
+        blocks = [b for b, _ in src.blocks()]
+    finally:
+        _finish(proc)
+    assert all(b.dtype == np.float32 for b in blocks) and {len(b) for b in blocks[:-1]} == {320}
+    np.testing.assert_array_equal(np.concatenate(blocks), q.astype(np.float32) / 32768)
+    assert src.stats()["format"] == "s16le" and src.stats()["samples"] == 16000
+
+
+def test_int16_read_as_float32_says_what_was_expected_and_how_to_fix_it():
+    src = StdinAudioSource(20.0, stream=io.BytesIO(_int16_speech(16000).tobytes()))
+    with pytest.raises(InputError) as e:
+        list(src.blocks())
+    msg = str(e.value)
+    assert msg.startswith("stdin: ") and "\n" not in msg
+    hint = ": expected raw 16 kHz mono float32 little-endian (f32le) PCM; for 16-bit PCM use "
+    assert msg.endswith(hint + "--stdin-format s16le"), msg
+
+
+def test_nan_and_far_beyond_full_scale_carry_the_hint():
+    x = _speech(1600)
+    x[800] = np.inf
+    with pytest.raises(InputError, match=r"NaN/inf sample at 0.050 s \(sample 800\): expected raw 16 kHz"):
+        list(StdinAudioSource(20.0, stream=io.BytesIO(x.astype("<f4").tobytes())).blocks())
+    x[800] = 3.0e5
+    with pytest.raises(InputError, match=r"sample 3e\+05 at 0.050 s \(sample 800\) is 1000 times full scale"):
+        list(StdinAudioSource(20.0, stream=io.BytesIO(x.astype("<f4").tobytes())).blocks())
+    x[800] = 8.0  # loud float audio (18 dB over full scale) is still audio
+    got = [b for b, _ in StdinAudioSource(20.0, stream=io.BytesIO(x.astype("<f4").tobytes())).blocks()]
+    np.testing.assert_array_equal(np.concatenate(got), x)
+
+
+def test_s16le_odd_byte_and_bad_format_names():
+    data = _int16_speech(100).tobytes() + b"\x01"
+    with pytest.raises(
+        InputError, match=r"1 trailing byte\(s\) after 100 samples \(s16le needs 2 bytes a sample\)"
+    ):
+        list(StdinAudioSource(20.0, stream=io.BytesIO(data), fmt="s16le").blocks())
+    with pytest.raises(InputError, match=r"--stdin-format must be one of f32le, s16le, got 'u8'"):
+        StdinAudioSource(20.0, fmt="u8")
+    with pytest.raises(InputError, match=r"--stdin-format applies only to --audio -"):
+        open_audio_source(str(TAKE1.with_suffix(".wav")), 20.0, stdin_format="s16le")
+    assert open_audio_source("-", 20.0, stdin_format="s16le").format.name == "s16le"
+
+
+def test_stream_cli_stdin_format_s16le_equals_the_same_samples_as_f32le(tmp_path):
+    q = _int16_speech(16000)
+    cli = [sys.executable, "-m", "speechact.driver.cli", "stream", "--audio", "-", "--fast", "--quiet"]
+    runs = {}
+    for name, fmt, data in (
+        ("s16", ["--stdin-format", "s16le"], q.tobytes()),
+        ("f32", [], (q.astype(np.float32) / 32768).astype("<f4").tobytes()),
+        ("wrong", [], q.tobytes()),
+    ):
+        rec = tmp_path / f"{name}.npz"
+        runs[name] = subprocess.run(
+            [*cli, *fmt, "--record", str(rec)], input=data, capture_output=True, timeout=120
+        )
+    for name in ("s16", "f32"):
+        assert runs[name].returncode == 0, runs[name].stderr.decode()[-2000:]
+    with np.load(tmp_path / "s16.npz") as a, np.load(tmp_path / "f32.npz") as b:
+        assert a["poses"].shape == (30, 165)
+        np.testing.assert_array_equal(a["poses"], b["poses"])
+    wrong = runs["wrong"]
+    assert wrong.returncode == 2 and b"for 16-bit PCM use --stdin-format s16le" in wrong.stderr, wrong.stderr
