@@ -460,6 +460,40 @@ def motion_measures(clips: Sequence[tuple[np.ndarray, np.ndarray]], reference: R
     }
 
 
+def noise_test_speeds(joints: np.ndarray, parts: Sequence[dict]) -> dict:
+    """Mean summed head + elbow + wrist speed in each part of a :func:`room_noise_clip`, by
+    construction rather than by the VAD: speech pieces whole, non-speech stretches after
+    ``metrics.SETTLE_S`` of settling. With the issue's goals: every stretch <= 1/3 of the speech
+    mean and >= ``metrics.FREEZE_SPEED_M_S``; speech >= 0.7 m/s."""
+    v = metrics.summed_speed(joints)
+    fps = metrics.MOTION_FPS
+    out, speech = [], []
+    for p in parts:
+        a = int(round(p["start_s"] * fps)) + (
+            0 if p["kind"] == "speech" else int(round(metrics.SETTLE_S * fps))
+        )
+        b = min(v.shape[0], int(round(p["end_s"] * fps)))
+        if b <= a:
+            continue
+        mean = float(v[a:b].mean())
+        out.append({"kind": p["kind"], "start_s": a / fps, "end_s": b / fps, "speed_m_s": mean})
+        if p["kind"] == "speech":
+            speech.append((mean, b - a))
+    speech_mean = sum(m * n for m, n in speech) / sum(n for _, n in speech) if speech else None
+    for o in out:
+        if o["kind"] != "speech" and speech_mean:
+            o["to_speech_ratio"] = o["speed_m_s"] / speech_mean
+    stretches = [o for o in out if o["kind"] != "speech"]
+    return {
+        "parts": out,
+        "speech_speed_m_s": speech_mean,
+        "worst_stretch_to_speech_ratio": max(
+            (o["to_speech_ratio"] for o in stretches if "to_speech_ratio" in o), default=None
+        ),
+        "stillest_stretch_m_s": min((o["speed_m_s"] for o in stretches), default=None),
+    }
+
+
 # ---------------------------------------------------------------------------------------------
 # scoring
 

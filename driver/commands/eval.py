@@ -21,6 +21,12 @@ Two ways to run it:
   a model:        speechact eval --model DIR --data BEAT2_DIR
       generates for every 10 s clip of the test split (through speechact.model.runtime) and
       scores the clips against their ground truth.
+  a model, one audio file:  speechact eval --model DIR --audio speech.wav [--gt real.npz]
+      [--noise-test] [--real take.npz ...]
+      generates for the audio and scores it as one recording; --noise-test first builds the
+      room-noise clip from the speech (stretches of digital silence, pink noise at -60 and
+      -50 dBFS, mains hum, keyboard clicks between its pieces), --real gives real motion to
+      compare with when there is no --gt (unseen speech).
 
 Metrics (constants in the report under "constants"):
   FID_k      Frechet distance of kinetic features (per joint: horizontal and vertical kinetic
@@ -31,6 +37,16 @@ Metrics (constants in the report under "constants"):
   Div-out    mean joint distance (m) between clips for different audio
   LD / LVD   face distance / velocity difference: SMPL-X jaw-line + lip landmarks when --smplx
              is given (mm, mm/s), else jaw + expression parameters (the report says which)
+Believable motion (speeds summed over the head, both elbows and both wrists; speech vs
+non-speech by the Silero voice-activity detector, probability >= 0.5 per frame):
+  FID_lk       Frechet distance of log-kinetic features (per joint: log of mean horizontal and
+               vertical kinetic energy and of mean |acceleration| x speed, + 0.01) of 2 s
+               windows every 0.5 s, z-scored by the real set (--gt, or --real when given)
+  speech m/s   mean speed in speech; idle m/s: in non-speech after 1 s of settling
+  idle/speech  their ratio (the issue's goal: <= 1/3, idle >= 0.015 m/s, speech >= 0.7 m/s)
+  wrist acc    mean wrist acceleration / the real motion's
+  boundary acc acceleration at code-window boundaries (every 4 frames) / inside windows
+  freeze s     longest run of speech frames with summed speed below 0.015 m/s
 Body metrics use the joints without the root translation (speakers walk about the stage).
 """
 
@@ -39,6 +55,7 @@ examples:
   speechact eval --pred gen.npz --audio talk.wav --gt talk.npz --out report.json --plots plots/
   speechact eval --pred gen.npz --audio talk.wav --gt talk.npz --smplx SMPLX_NEUTRAL_2020.npz
   speechact eval --model models/speechact --data data/beat2 --out report.json
+  speechact eval --model models/speechact --audio talk.wav --noise-test --real take1.npz
 """
 
 
@@ -70,6 +87,18 @@ def register(sub) -> None:
     ds.add_argument("--max-clips", type=int, metavar="N", help="score only the first N clips")
     ds.add_argument("--speaker", help="speaker name passed to the model")
     ds.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0 = argmax)")
+    ds.add_argument(
+        "--noise-test",
+        action="store_true",
+        help="with --model --audio: score the room-noise clip built from the speech instead",
+    )
+    ds.add_argument(
+        "--real",
+        metavar="Y.npz",
+        action="append",
+        help="real motion (BEAT2 layout) for FID_lk and the wrist acceleration ratio; repeatable "
+        "(default: --gt)",
+    )
     o = p.add_argument_group("common")
     o.add_argument(
         "--smplx",
@@ -97,6 +126,12 @@ def _load_models(args):
 
 
 def _check_args(args) -> str:
+    if args.model is not None and args.pred is None and args.data is None and args.audio is not None:
+        if args.noise_test and args.gt:
+            raise InputError("--noise-test changes the audio's timing: it cannot take --gt")
+        return "generate"
+    if args.noise_test:
+        raise InputError("--noise-test needs --model DIR --audio X.wav (and no --pred)")
     if args.data is not None or (args.model is not None and args.pred is None):
         if args.pred or args.audio or args.gt:
             raise InputError("use either --pred/--audio[/--gt] or --model/--data, not both")
@@ -157,7 +192,78 @@ def _run_clip(args, body, face):
         seed=args.seed,
         random_codes=random_codes,
         inputs=inputs,
+        reference=_reference(args, body),
     )
+
+
+def _reference(args, body):
+    """The --real files as a RealReference (None without --real)."""
+    from speechact.model import evaluate
+    from speechact.model.data.motion import load_motion_npz
+
+    if not args.real:
+        return None
+    clips = [evaluate.joints_of(body, evaluate.Motion.from_dict(load_motion_npz(Path(p)))) for p in args.real]
+    return evaluate.RealReference.from_joints(clips, "--real " + " ".join(args.real))
+
+
+def _run_generate(args, body, face):
+    """--model DIR --audio X.wav: generate through the runtime, then score as one recording."""
+    import numpy as np
+
+    from speechact.model import evaluate
+    from speechact.model.data.motion import load_motion_npz, load_wav_16k
+
+    model, audio_path = Path(args.model), Path(args.audio)
+    if not model.is_dir():
+        raise InputError(f"{model}: model directory not found")
+    audio = load_wav_16k(audio_path)
+    parts = None
+    if args.noise_test:
+        audio, parts = evaluate.room_noise_clip(audio, seed=args.seed)
+    gt_d = load_motion_npz(Path(args.gt)) if args.gt else None
+    betas = gt_d["betas"] if gt_d is not None else np.zeros(10)
+    d = evaluate.runtime_generate(
+        model, audio, speaker=args.speaker, seed=args.seed, temperature=args.temperature
+    )
+    pred = evaluate.generated_motion(d, betas, f"the model in {model}")
+    frames = pred.frames
+    gt = None
+    if gt_d is not None:
+        n_gt = gt_d["poses"].shape[0]
+        if abs(n_gt - frames) > 30:
+            raise InputError(
+                f"{args.gt}: {n_gt} frames but {audio_path.name} gives {frames}: the ground truth "
+                "must cover the same audio (within 1 s)"
+            )
+        frames = min(frames, n_gt)
+        gt = evaluate.Motion.from_dict(gt_d).cut(slice(0, frames))
+        pred = pred.cut(slice(0, frames))
+    inputs = {
+        "model": str(model),
+        "audio": str(audio_path),
+        "gt": args.gt,
+        "real": args.real,
+        "noise_test": bool(args.noise_test),
+        "seed": args.seed,
+        "temperature": args.temperature,
+    }
+    report, plot = evaluate.evaluate_clip(
+        pred,
+        audio[: int(round(frames * 16000 / 30))],
+        gt,
+        body=body,
+        face_landmarks=face,
+        window_s=args.window_s,
+        hop_s=args.hop_s,
+        seed=args.seed,
+        random_codes=evaluate.runtime_random_codes(model),
+        inputs=inputs,
+        reference=_reference(args, body),
+    )
+    if parts is not None:
+        report["noise_test"] = evaluate.noise_test_speeds(evaluate.joints_of(body, pred), parts)
+    return report, plot
 
 
 # BeatAlign's onset detection is librosa's; it comes with the `eval` extra, not the base install.
@@ -198,6 +304,8 @@ def run(args) -> int:
             temperature=args.temperature,
             progress=not args.quiet,
         )
+    elif mode == "generate":
+        report, plot = _run_generate(args, body, face)
     else:
         report, plot = _run_clip(args, body, face)
     report = evaluate.to_jsonable(report)

@@ -290,3 +290,57 @@ def test_dataset_mode_has_the_motion_measures(flat_data):
     assert rows["ground_truth"]["wrist_acc_ratio"] == pytest.approx(1.0)
     assert rows["generated"]["wrist_acc_ratio"] == 0.0
     assert report["real_reference"] == "ground truth" and "speech_fraction" in report["speech"]
+
+
+def test_noise_test_speeds_by_construction():
+    # per-joint speed s_t (x_t - x_{t-1} = s_t / 30): 0.2 m/s in speech (frames 0-29, 90-119),
+    # 0.16 while settling (30-59), 0.04 after (60-89). The central velocity at t is
+    # (s_t + s_{t+1}) / 2, so summed over 5 joints: the stretch's frames 60-88 give 0.2 and frame 89
+    # (next to speech) 0.6 -> (29 * 0.2 + 0.6) / 30; speech: frame 29 gives 0.9, all others 1.0.
+    s = np.concatenate([np.full(30, 0.2), np.full(30, 0.16), np.full(30, 0.04), np.full(30, 0.2)])
+    x = np.zeros((120, 55, 3))
+    x[:, metrics.HEAD_ARM_INDEX, 0] = (np.cumsum(s) / 30.0)[:, None]
+    parts = [
+        {"kind": "speech", "start_s": 0.0, "end_s": 1.0},
+        {"kind": "pink_-50dBFS", "start_s": 1.0, "end_s": 3.0},
+        {"kind": "speech", "start_s": 3.0, "end_s": 4.0},
+    ]
+    r = evaluate.noise_test_speeds(x, parts)
+    stretch = r["parts"][1]
+    idle, speech = (29 * 0.2 + 0.6) / 30, (59 * 1.0 + 0.9) / 60
+    assert stretch["start_s"] == 2.0 and stretch["speed_m_s"] == pytest.approx(idle)
+    assert r["speech_speed_m_s"] == pytest.approx(speech)
+    assert r["worst_stretch_to_speech_ratio"] == pytest.approx(idle / speech)
+    assert r["stillest_stretch_m_s"] == pytest.approx(idle)
+
+
+def test_cli_scores_the_bundled_model_on_the_noise_clip(tmp_path):
+    from speechact.driver.cli import main
+    from speechact.model.runtime import default_model_dir
+
+    out = tmp_path / "noise.json"
+    rc = main(
+        [
+            "eval",
+            "--model",
+            str(default_model_dir()),
+            "--audio",
+            str(TAKE1.with_suffix(".wav")),
+            "--noise-test",
+            "--real",
+            str(TAKE2.with_suffix(".npz")),
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    report = json.loads(out.read_text())
+    assert report["inputs"]["noise_test"] and report["real_reference"].startswith("--real")
+    row = report["rows"]["generated"]
+    for m in evaluate.MOTION_KEYS:
+        assert m in row
+    assert row["fid_lk"] is not None and row["speech_speed_m_s"] > 0.0
+    kinds = [p["kind"] for p in report["noise_test"]["parts"]]
+    assert kinds.count("speech") == 6 and "keyboard_clicks" in kinds
+    assert report["duration_s"] == pytest.approx(10.0 + 20.0, abs=0.05)
