@@ -130,6 +130,7 @@ class CanMitBus(Bus):
             self._motors[j.name] = mot
             self._by_reply[(mot.reply_id, key)] = mot
         self.joint_names = tuple(self._motors)
+        self.servo_ids = tuple(x.id for x in self._motors.values())
         self._lock = threading.RLock()
         self._can: can.BusABC | None = None
         self._connected = False

@@ -175,6 +175,7 @@ class DynamixelBus(Bus):
             hi = min(m.max_tick, math.floor(m.centre_tick + j.max_rad / m.rad_per_tick + 1e-9))
             self._servos[j.name] = _Servo(j, m, lo, hi)
         self.joint_names = tuple(self._servos)
+        self.servo_ids = tuple(x.id for x in self._servos.values())
         self._lock = threading.RLock()
         self._ph = PacketHandler(2.0)
         self._port: LatencyPort | None = None

@@ -76,6 +76,13 @@ def add_arguments(p) -> None:
         help="with --bus mock: inject faults, e.g. 'silent:3@2-4,overload:12@5-6,vanish@8-9' "
         "(see `speechact mock-bus --help`)",
     )
+    g.add_argument(
+        "--no-guard",
+        action="store_true",
+        help="real buses only: do not start the bus guard, the second process that sends torque-off "
+        "if this one is killed (SIGKILL, out of memory); without it a killed stream leaves Dynamixels "
+        "stiff at their last goal",
+    )
 
 
 def from_args(args) -> list:
@@ -87,7 +94,9 @@ def from_args(args) -> list:
         if bus or faults:
             raise InputError("--bus/--bus-faults need --robot ROBOT.yaml")
         return []
-    sink, _cleanup = make_robot_sink(robot_path, bus_spec=bus, faults=faults)
+    sink, _cleanup = make_robot_sink(
+        robot_path, bus_spec=bus, faults=faults, guard=not getattr(args, "no_guard", False)
+    )
     return [sink]
 
 
@@ -101,6 +110,7 @@ def make_robot_sink(
     body_model=None,
     betas: np.ndarray | None = None,
     bus_options: dict | None = None,
+    guard: bool = True,
 ):
     """A ``RobotSink`` for a description file and a ``--bus`` value; returns ``(sink, cleanup)``.
 
@@ -126,6 +136,7 @@ def make_robot_sink(
         body_model=body_model,
         betas=betas,
         bus_options=bus_options,
+        guard=guard,
     )
     return sink, sink.close
 
@@ -203,6 +214,16 @@ def build_buses(
     return buses, mocks
 
 
+def guard_target(bus: Bus):
+    """What the bus guard needs to reach a bus's servos after this process is gone."""
+    from speechact.driver.bus.guard import GuardTarget
+
+    ids = tuple(bus.servo_ids)
+    if bus.kind == "dynamixel":
+        return GuardTarget("dynamixel", ids, port=bus.port_name, baud=bus.baud)
+    return GuardTarget("can", ids, interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
+
+
 def frame_targets(retargeter: Retargeter, frame: MotionFrame, skeleton: Skeleton | None = None) -> np.ndarray:
     """One frame's joint targets (YAML order, before safety). Any failure gives NaN (= hold).
 
@@ -245,6 +266,7 @@ class RobotSink:
         bus_options: dict | None = None,
         frame_queue: int = 16,
         clock=time.monotonic,
+        guard: bool = True,
     ) -> None:
         self.name = name
         self.robot = robot
@@ -273,6 +295,9 @@ class RobotSink:
         self.nonfinite_targets = 0
         self._retarget_s: deque = deque(maxlen=5000)
         self.close_error: str | None = None
+        # The bus guard (``driver.bus.guard``) only makes sense for servos outside this process.
+        self._want_guard = guard and buses is None and (bus_spec is None or bus_spec.kind != "mock")
+        self.guard = None
 
     # ----------------------------------------------------------------- lifecycle
     def open(self) -> None:
@@ -296,6 +321,10 @@ class RobotSink:
             )
         names = list(self.robot.joint_names)
         started: list[BusController] = []
+        if self._want_guard:
+            from speechact.driver.bus.guard import Guard
+
+            self.guard = Guard.start([guard_target(b) for b in buses.values()])
         try:
             for b in self.robot.buses:
                 joints = self.robot.joints_on(b.name)
@@ -330,6 +359,12 @@ class RobotSink:
         for m in self.mocks.values():
             m.close()
         self.controllers.clear()
+        self._release_guard()
+
+    def _release_guard(self) -> None:
+        if self.guard is not None:
+            self.guard.release()
+            self.guard = None
 
     def write(self, frame: MotionFrame) -> None:
         """Queue a frame for the retarget thread (never blocks; a full queue drops the oldest).
@@ -368,6 +403,8 @@ class RobotSink:
                 problems.append(f"bus {name!r}: {c.error}")
         for m in self.mocks.values():
             m.close()
+        if all(not c.running for c in self.controllers.values()):
+            self._release_guard()  # the loops did their own shutdown (else the guard stays armed)
         if self._worker is not None and self._worker.is_alive():
             problems.append("retarget thread did not stop")
         if problems:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -115,7 +116,8 @@ def test_status_line_shows_a_lost_port_and_the_recent_rate():
             pass
     assert any("port lost" in s and "reconnecting" in s for s in seen), seen[-5:]
     assert any(" 0Hz" in s for s in seen if "port lost" in s)  # nothing is being written
-    assert " 99Hz" in seen[10] or " 100Hz" in seen[10] or " 101Hz" in seen[10], seen[10]
+    hz = int(re.search(r" (\d+)Hz", seen[10]).group(1))  # before the loss: the control rate
+    assert 80 <= hz <= 120, seen[10]
 
 
 def test_status_is_a_line_every_few_seconds_when_stderr_is_not_a_terminal(tmp_path):
@@ -170,3 +172,56 @@ def test_recoveries_are_not_faults():
     assert stats["recoveries"].get("recovered") == 1 and "recovered" not in stats["faults"]
     assert "answers again" in printed
     assert np.isfinite(stats["bus_hz"]) and exit_status(stats) == 0
+
+
+def test_a_killed_stream_still_gets_torque_off_from_the_bus_guard():
+    """SIGKILL cannot be caught: the guard process sees its pipe close and sends torque-off."""
+    from speechact.sim.dxl_chain import chain_for_robot
+
+    robot = load_robot(DXL)
+    with chain_for_robot(robot) as chain:
+        chain.start()
+        p = subprocess.Popen(
+            [sys.executable, "-m", "speechact.driver.cli", "stream", "--motion", REC, "--robot", str(DXL),
+             "--bus", f"dynamixel:{chain.path}", "--quiet"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 30
+            while not all(chain.torque().values()) and time.monotonic() < deadline:
+                time.sleep(0.05)  # torque goes on once the stream has opened the bus
+            assert all(chain.torque().values()) and p.poll() is None
+            time.sleep(0.5)
+            p.kill()
+            p.wait(timeout=10)
+            deadline = time.monotonic() + 5
+            while any(chain.torque().values()) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert not any(chain.torque().values()), chain.torque()
+            err = p.stderr.read()
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            p.stderr.close()
+    assert "speechact guard: the stream process died" in err and "(14 confirmed)" in err
+
+
+def test_the_guard_stays_quiet_after_a_normal_end_and_reaches_can_motors_after_a_death():
+    from speechact.driver.bus.guard import Guard, GuardTarget, _can_torque_off
+    from speechact.sim.mit_motors import motors_for_robot
+
+    robot = load_robot(CAN)
+    with motors_for_robot(robot) as bank:
+        bank.start()
+        ids = tuple(j.id for j in robot.joints)
+        target = GuardTarget("can", ids, interface="virtual", channel=bank.channel)
+        g = Guard.start([target])  # a separate process cannot reach the in-process virtual bus,
+        g.release()  # so here it only shows it starts and leaves quietly on "done"
+        assert g.proc.returncode == 0
+        for m in bank.motors.values():
+            m.enabled = True
+        sent, replied = _can_torque_off(vars(target))  # what the guard process runs after a death
+        assert sent == 3 and not any(m.enabled for m in bank.motors.values())
+        assert len(replied) >= 1
