@@ -28,6 +28,7 @@ from typing import TextIO
 import numpy as np
 
 from speechact.model.body import layout
+from speechact.model.errors import InputError
 from speechact.model.fileio import atomic_path, atomic_savez, write_new_file
 from speechact.model.frame import MotionFrame
 
@@ -169,6 +170,8 @@ class FrameRecorder:
 
     def open(self) -> None:
         """Start a new recording: a fresh staging folder beside the target."""
+        if self.path.is_dir():
+            raise InputError(f"{self.path}: is a directory (a recording needs a file name)")
         self.discard()
         self._frames = 0
         self.incomplete = None

@@ -97,6 +97,12 @@ def test_frames_go_to_disk_in_blocks_and_the_file_equals_the_in_memory_writers(t
     assert (tmp_path / "a.bvh").read_bytes() == (tmp_path / "b.bvh").read_bytes()
 
 
+def test_a_folder_as_the_target_is_refused_before_the_stream_starts(tmp_path):
+    with pytest.raises(InputError, match="is a directory"):
+        NpzRecorder(tmp_path).open()
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_stream_with_no_frame_writes_nothing(tmp_path):
     rec = NpzRecorder(tmp_path / "none.npz")
     rec.open()
