@@ -464,7 +464,8 @@ def noise_test_speeds(joints: np.ndarray, parts: Sequence[dict]) -> dict:
     """Mean summed head + elbow + wrist speed in each part of a :func:`room_noise_clip`, by
     construction rather than by the VAD: speech pieces whole, non-speech stretches after
     ``metrics.SETTLE_S`` of settling. With the issue's goals: every stretch <= 1/3 of the speech
-    mean and >= ``metrics.FREEZE_SPEED_M_S``; speech >= 0.7 m/s."""
+    mean and >= ``metrics.FREEZE_SPEED_M_S``; speech >= 0.7 m/s. ``longest_still_s``: the
+    longest run of frames in the scored part below ``metrics.FREEZE_SPEED_M_S`` (a statue)."""
     v = metrics.summed_speed(joints)
     fps = metrics.MOTION_FPS
     out, speech = [], []
@@ -476,7 +477,16 @@ def noise_test_speeds(joints: np.ndarray, parts: Sequence[dict]) -> dict:
         if b <= a:
             continue
         mean = float(v[a:b].mean())
-        out.append({"kind": p["kind"], "start_s": a / fps, "end_s": b / fps, "speed_m_s": mean})
+        still = max((e - s for s, e in metrics.runs(v[a:b] < metrics.FREEZE_SPEED_M_S)), default=0) / fps
+        out.append(
+            {
+                "kind": p["kind"],
+                "start_s": a / fps,
+                "end_s": b / fps,
+                "speed_m_s": mean,
+                "longest_still_s": still,
+            }
+        )
         if p["kind"] == "speech":
             speech.append((mean, b - a))
     speech_mean = sum(m * n for m, n in speech) / sum(n for _, n in speech) if speech else None

@@ -312,6 +312,10 @@ def test_noise_test_speeds_by_construction():
     assert r["speech_speed_m_s"] == pytest.approx(speech)
     assert r["worst_stretch_to_speech_ratio"] == pytest.approx(idle / speech)
     assert r["stillest_stretch_m_s"] == pytest.approx(idle)
+    assert stretch["longest_still_s"] == 0.0
+    x[60:, metrics.HEAD_ARM_INDEX, 0] = x[60, metrics.HEAD_ARM_INDEX, 0]  # a statue from frame 60 on
+    r = evaluate.noise_test_speeds(x, parts)
+    assert r["parts"][1]["longest_still_s"] == pytest.approx(29 / 30)  # frame 60 still sees 59 -> 61
 
 
 def test_cli_scores_the_bundled_model_on_the_noise_clip(tmp_path):
