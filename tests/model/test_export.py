@@ -19,6 +19,7 @@ from speechact.model.export import export_model, load_bundle, write_random_check
 from speechact.model.runtime import EXPORT_FORMAT_VERSION, GRAPHS, METADATA_FILE, OnnxRunner, generate_offline
 from tests.conftest import TAKE1
 from tests.fakes.tiny_model import SPEAKERS, tiny_model
+from tests.model.tolerance import assert_f32_close, torch_reductions
 
 
 @pytest.fixture(scope="session")
@@ -69,8 +70,10 @@ def test_decoder_graph_is_one_graph_for_steps_and_the_parallel_form(tiny):
     whole, _ = runner.decode(codes, np.zeros_like(cache))
     with torch.no_grad():
         ref = vq.decode_codes(torch.from_numpy(codes)[None])[0].numpy()
-    assert np.abs(np.concatenate(steps) - ref).max() < 1e-5
-    assert np.abs(whole - ref).max() < 1e-5
+    # float32 rounding only (tests/model/tolerance.py), sized by the decoder's own layers
+    tol = torch_reductions(vq.decoder)
+    assert_f32_close(np.concatenate(steps), ref, **tol, what="onnxruntime steps vs torch decode")
+    assert_f32_close(whole, ref, **tol, what="onnxruntime whole vs torch decode")
 
 
 def test_fp16_export_replaces_a_model_directory_and_leaves_other_folders_alone(tiny, tmp_path):

@@ -11,6 +11,7 @@ from speechact.model.body import layout
 from speechact.model.errors import InputError
 from speechact.model.face import FROZEN_PREFIX, FaceConfig, FaceGenerator
 from speechact.model.losses import face_loss
+from tests.model.tolerance import assert_f32_close, torch_reductions
 
 CFG = FaceConfig(
     num_speakers=2, width=32, blocks=3, kernel=3, dilation_growth=2, adapt_blocks=1, attn_heads=2
@@ -45,8 +46,10 @@ def test_mfcc_face_step_equals_forward_for_any_chunking(seed):
         jaws.append(j)
         exprs.append(e)
         i += n
-    torch.testing.assert_close(torch.cat(jaws, 1), whole["jaw"], atol=1e-5, rtol=0)
-    torch.testing.assert_close(torch.cat(exprs, 1), whole["expressions"], atol=1e-5, rtol=0)
+    # float32 rounding only (tests/model/tolerance.py), sized by the network's own layers
+    tol = torch_reductions(f)
+    assert_f32_close(torch.cat(jaws, 1), whole["jaw"], **tol, what="stepped vs whole jaw")
+    assert_f32_close(torch.cat(exprs, 1), whole["expressions"], **tol, what="stepped vs whole expressions")
 
 
 @torch.no_grad()

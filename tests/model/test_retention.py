@@ -18,10 +18,20 @@ from speechact.model.retention import (
     rotary_cos_sin,
     rotary_cos_sin_np,
 )
+from tests.model.tolerance import assert_f32_close
 
 SMALL = RetentionConfig(dim=32, heads=4, layers=2, ffn_dim=64, dropout=0.0)
 PAPER = RetentionConfig(dropout=0.0)  # 2 layers x 256 wide x 8 heads, value width 512
-TOL = 1e-5  # float32
+
+
+def _close(a, b, cfg: RetentionConfig, positions: int, *, scale=None, what="outputs"):
+    """Two modes over the same weights differ by float32 rounding only (tests/model/tolerance.py).
+
+    The longest sum in a layer: the FFN's or the value projection's inputs, or (parallel and
+    chunkwise retention) the positions summed into one output.
+    """
+    n = max(cfg.dim, cfg.ffn_dim, cfg.value_factor * cfg.dim, positions)
+    return assert_f32_close(a, b, n=n, layers=cfg.layers, scale=scale, what=what)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -79,10 +89,10 @@ def test_three_modes_agree(cfg):
         y_par = net(x)
         y_rec, s_rec = _recurrent(net, x)
         y_chk, s_chk = net.forward_chunkwise(x, chunk_size=16)
-    assert (y_par - y_rec).abs().max() < TOL
-    assert (y_par - y_chk).abs().max() < TOL
-    # the states agree too (they are unnormalised sums, so compare relative to their size)
-    assert (s_rec - s_chk).abs().max() < TOL * s_rec.abs().max()
+    _close(y_rec, y_par, cfg, x.shape[1], what="recurrent vs parallel")
+    _close(y_chk, y_par, cfg, x.shape[1], what="chunkwise vs parallel")
+    # the states agree too (unnormalised sums over the positions: relative to their size)
+    _close(s_chk, s_rec, cfg, x.shape[1], what="chunkwise vs recurrent state")
 
 
 @settings(max_examples=15, deadline=None)
@@ -97,7 +107,7 @@ def test_any_chunking_equals_parallel(sizes, seed):
     with torch.no_grad():
         y_par = net(x)
         y_chk, _ = _chunked(net, x, sizes)
-    assert (y_par - y_chk).abs().max() < TOL
+    _close(y_chk, y_par, SMALL, x.shape[1])
 
 
 def test_chunks_continue_a_recurrent_stream():
@@ -109,7 +119,7 @@ def test_chunks_continue_a_recurrent_stream():
         y1, s = _recurrent(net, x[:, :17])
         y2, s = net.forward_chunk(x[:, 17:41], s, 17)
         y3, _ = _recurrent(net, x[:, 41:], start=41, state=s)
-    assert (torch.cat([y1, y2, y3], dim=1) - y_par).abs().max() < TOL
+    _close(torch.cat([y1, y2, y3], dim=1), y_par, SMALL, x.shape[1])
 
 
 def test_step_is_a_pure_function():
@@ -125,10 +135,12 @@ def test_step_is_a_pure_function():
     assert torch.equal(y_a, y_b) and torch.equal(s_a, s_b)
     assert all(torch.equal(before[k], v) for k, v in net.state_dict().items())
     assert s_a.shape == SMALL.state_shape(3)
-    # batch rows are independent streams: row 1 alone gives the same answer
+    # batch rows are independent streams: row 1 alone gives the same answer, up to rounding (a
+    # batch of 1 takes other matrix kernels than a batch of 3: AVX-512 showed 1.19e-6 here)
     with torch.no_grad():
         y_1, s_1 = net.step(x[1:2], state[1:2], cos[1:2], sin[1:2])
-    assert (y_1 - y_a[1:2]).abs().max() < 1e-6 and (s_1 - s_a[1:2]).abs().max() < 1e-5
+    _close(y_1, y_a[1:2], SMALL, 1, what="row 1 alone vs in the batch")
+    _close(s_1, s_a[1:2], SMALL, 1, what="row 1's state alone vs in the batch")
 
 
 def test_phases_are_exact_far_into_a_stream():
@@ -145,9 +157,10 @@ def test_phases_are_exact_far_into_a_stream():
     net = _net(SMALL)
     x = torch.randn(1, 40, SMALL.dim)
     with torch.no_grad():
-        assert (net(x) - net(x, start=10**6)).abs().max() < TOL
+        y_near = net(x)
+        _close(net(x, start=10**6), y_near, SMALL, x.shape[1], what="parallel at 10**6 vs at 0")
         y_far, _ = _recurrent(net, x, start=10**6)
-    assert (y_far - net(x).detach()).abs().max() < TOL
+    _close(y_far, y_near, SMALL, x.shape[1], what="recurrent at 10**6 vs parallel at 0")
 
 
 @pytest.mark.slow
@@ -160,9 +173,10 @@ def test_hour_long_recurrent_stream_tail_matches_parallel():
     history before the tail, which head h has decayed by gamma_h**j at tail index j; with the
     tiny config's 2 heads gamma_max = 1 - 2**-6, so at j >= 1,024 the missing history weighs
     gamma_max**1024 ~ 1e-7 relative (in the outputs and in the decay mass c_n alike). We therefore
-    expect, and assert, float32 rounding only: 1e-5 on the last 512 outputs, and the same 1e-5
-    everywhere after j = 1,024. The float32 state stays bounded (it is a decayed sum: at most
-    1/(1-gamma) = 64 times one step's outer product), so no error accumulates over the hour.
+    expect, and assert, float32 rounding only (the bound of tests/model/tolerance.py over the
+    tail's positions) on the last 512 outputs and everywhere after j = 1,024. The float32 state
+    stays bounded (it is a decayed sum: at most 1/(1-gamma) = 64 times one step's outer
+    product), so no error accumulates over the hour.
     """
     cfg = RetentionConfig(dim=8, heads=2, layers=1, ffn_dim=16, value_factor=1, dropout=0.0)
     net = _net(cfg, seed=7)
@@ -179,8 +193,8 @@ def test_hour_long_recurrent_stream_tail_matches_parallel():
         y_rec = torch.cat(ys)[n_steps - tail :]
         y_par = net(x[:, n_steps - tail :])[0]
     err = (y_rec - y_par).abs().max(dim=-1).values
-    assert err[1024:].max() < TOL
-    assert err[-512:].max() < TOL
+    _close(y_rec[1024:], y_par[1024:], cfg, tail, what="tail after j = 1024")
+    _close(y_rec[-512:], y_par[-512:], cfg, tail, what="last 512 outputs")
     assert torch.isfinite(state).all() and state.abs().max() < 1e4
     # and the tail really needs the decay: right after the tail's start the history still shows
     assert err[:8].max() > 1e-3

@@ -33,6 +33,7 @@ from speechact.model.translator import sample_codes
 from tests.conftest import LIBRIVOX, TAKE1
 from tests.fakes.no_torch import BLOCK_TORCH
 from tests.fakes.tiny_model import tiny_model
+from tests.model.tolerance import assert_f32_close, f32_tol, torch_reductions
 
 MOTION_KEYS = ("poses", "trans", "expressions")
 
@@ -75,8 +76,16 @@ def _stream(runner, samples, blocks, **kw):
     }
 
 
-def _max_diff(a, b):
-    return max(float(np.abs(a[k] - b[k]).max()) for k in MOTION_KEYS)
+def _motion_tol(torch_runner) -> dict:
+    """``n``/``layers`` for float32 rounding (tests/model/tolerance.py) once the codes agree: the
+    motion then differs only by the rounding in the decoder, G_P and face networks."""
+    return torch_reductions(torch_runner.vqvae.decoder, torch_runner.gp, torch_runner.face_model)
+
+
+def _assert_motion_close(got, ref, torch_runner, what: str) -> None:
+    tol = _motion_tol(torch_runner)
+    for k in MOTION_KEYS:
+        assert_f32_close(got[k], ref[k], **tol, what=f"{what}: {k}")
 
 
 def test_rotary_phases_match_the_training_code_at_hour_long_positions():
@@ -118,12 +127,12 @@ def test_onnx_runner_equals_torch_runner(onnx_runner, torch_runner, speech):
         a = _stream(onnx_runner, speech, [320], **kw)
         b = _stream(torch_runner, speech, [320], **kw)
         np.testing.assert_array_equal(a["codes"], b["codes"])
-        assert _max_diff(a, b) < 1e-4
+        _assert_motion_close(a, b, torch_runner, f"onnxruntime vs torch {kw}")
     assert np.unique(a["codes"]).size > 3  # sampling visits many codes
     assert a["poses"].std(0).mean() > 1e-2  # the random model's motion really moves
 
 
-def test_streaming_in_any_blocks_equals_offline(onnx_runner):
+def test_streaming_in_any_blocks_equals_offline(onnx_runner, torch_runner):
     """Odd block sizes, a clip whose length is not a whole number of windows (LibriVox, 5.3 s)."""
     x = load_audio_16k(LIBRIVOX)
     total = num_frames(x.shape[0])
@@ -133,20 +142,21 @@ def test_streaming_in_any_blocks_equals_offline(onnx_runner):
     for blocks in ([1, 7, 5000, 13], [112], [1600], [x.shape[0]]):
         got = _stream(onnx_runner, x, blocks)
         assert got["poses"].shape[0] == total
-        assert _max_diff(got, ref) < 1e-4
+        _assert_motion_close(got, ref, torch_runner, f"blocks {blocks} vs offline")
         np.testing.assert_array_equal(got["codes"], ref["codes"])
 
 
-def test_jaw_comes_from_the_face_and_trans_is_height_only(onnx_runner, speech):
+def test_jaw_comes_from_the_face_and_trans_is_height_only(onnx_runner, torch_runner, speech):
     out = generate_offline(onnx_runner, speech[:32000])
     engine = MotionEngine(onnx_runner)
     frames = engine.push(speech[:32000]) + engine.flush()
     jaw = np.stack([f.jaw for f in frames])
-    np.testing.assert_allclose(jaw, out["poses"][:, 66:69], atol=1e-6)
+    tol = _motion_tol(torch_runner)
+    assert_f32_close(jaw, out["poses"][:, 66:69], **tol, what="streamed jaw vs offline poses")
     assert np.all(out["trans"][:, [0, 2]] == 0)  # G_P predicts the height only
 
 
-def test_same_seed_same_motion_different_seed_different_motion(onnx_runner, speech):
+def test_same_seed_same_motion_different_seed_different_motion(onnx_runner, torch_runner, speech):
     x = speech[:48000]
     a = generate_offline(onnx_runner, x, temperature=1.0, seed=5)
     b = generate_offline(onnx_runner, x, temperature=1.0, seed=5)
@@ -163,7 +173,8 @@ def test_same_seed_same_motion_different_seed_different_motion(onnx_runner, spee
     engine.reset(5)
     third = engine.push(x) + engine.flush()
     assert np.array_equal(np.stack([f.poses for f in first]), np.stack([f.poses for f in third]))
-    np.testing.assert_allclose(np.stack([f.poses for f in second]), c["poses"], atol=1e-6)
+    got = np.stack([f.poses for f in second])
+    assert_f32_close(got, c["poses"], **_motion_tol(torch_runner), what="reset(6) stream vs offline seed 6")
 
 
 def test_frames_carry_the_arrival_time_of_the_block_that_completed_their_window(onnx_runner, speech):
@@ -310,8 +321,9 @@ def test_model_directory_problems_name_the_file_and_key(tiny, tmp_path):
         ModelMeta.load(d)
 
 
-def test_the_live_path_runs_without_torch(tiny):
+def test_the_live_path_runs_without_torch(tiny, torch_runner):
     """OnnxRunner + MotionEngine + generate_offline in a process where importing torch fails."""
+    tol_per_rad = f32_tol(**_motion_tol(torch_runner))  # times max |poses| in the child
     code = BLOCK_TORCH + textwrap.dedent(
         f"""
         import numpy as np
@@ -325,7 +337,8 @@ def test_the_live_path_runs_without_torch(tiny):
             frames += engine.push(x[i : i + 320])
         frames += engine.flush()
         ref = generate_offline(runner, x)
-        assert len(frames) == 300 and np.abs(np.stack([f.poses for f in frames]) - ref["poses"]).max() < 1e-4
+        err = np.abs(np.stack([f.poses for f in frames]) - ref["poses"]).max()
+        assert len(frames) == 300 and err <= {tol_per_rad!r} * np.abs(ref["poses"]).max(), err
         try:
             import torch  # noqa: F401
         except ImportError:

@@ -21,6 +21,7 @@ from speechact.model.errors import InputError
 from speechact.model.features import MfccConfig, mfcc_frames
 from speechact.model.train import train_stage
 from tests.conftest import TAKE1, TAKE2
+from tests.model.tolerance import assert_f32_close, torch_reductions
 
 # A few real windows: 32 frames every 64 of the 240 training frames of each take = 8 windows,
 # all in one batch, so the step-1 and last-step training losses are over the same data.
@@ -138,7 +139,7 @@ def test_checkpoints_carry_their_config_and_rebuild_the_models(trained):
         )
         points = vq.decode_codes(codes)
         assert points.shape == (1, 64, point_set.num_points, 3)
-        torch.testing.assert_close(frames, points[:, :4], atol=1e-5, rtol=0)
+        assert_f32_close(frames, points[:, :4], **torch_reductions(vq.decoder), what="step vs whole decode")
         smplx = gp(points)
         assert smplx["poses"].shape == (1, 64, 165) and torch.isfinite(smplx["poses"]).all()
         out = face(spk, mfcc=mfcc)

@@ -26,6 +26,7 @@ from speechact.model.translator import (
     soft_code_features,
 )
 from tests.conftest import TAKE1
+from tests.model.tolerance import assert_f32_close
 
 TINY = TranslatorConfig(
     num_codes=48,
@@ -83,8 +84,11 @@ def test_forward_chunk_and_step_agree():
             )
             chunks.append(lg)
             start += size
-    assert (torch.stack(steps, dim=1) - logits).abs().max() < 1e-5
-    assert (torch.cat(chunks, dim=1) - logits).abs().max() < 1e-5
+    # float32 rounding only (tests/model/tolerance.py): the audio projection's w_m * 64 inputs
+    # are the longest sum; the retention layers plus the projection and the head
+    tol = {"n": TINY.w_m * TINY.mfcc_dim, "layers": TINY.retention.layers + 2}
+    assert_f32_close(torch.stack(steps, dim=1), logits, **tol, what="recurrent vs parallel logits")
+    assert_f32_close(torch.cat(chunks, dim=1), logits, **tol, what="chunkwise vs parallel logits")
 
 
 def test_greedy_generate_is_consistent_with_teacher_forcing():
@@ -253,7 +257,7 @@ def test_translator_overfits_real_mfcc_windows():
 @pytest.mark.filterwarnings("ignore::FutureWarning")  # torch.export internals (treespec)
 def test_step_exports_to_onnx_and_matches_onnxruntime(tmp_path):
     """The recurrent step exports with static shapes and real-valued rotary; 30 chained steps in
-    onnxruntime (state fed back) match torch to 1e-4."""
+    onnxruntime (state fed back) match torch to float32 rounding (tests/model/tolerance.py)."""
     tr = _translator(seed=4)
     step = TranslatorStep(tr).eval()
     path = tmp_path / "translator_step.onnx"
@@ -290,8 +294,10 @@ def test_step_exports_to_onnx_and_matches_onnxruntime(tmp_path):
                 "sin": sin.numpy(),
             },
         )
-        assert np.abs(logits_o - logits_t.numpy()).max() < 1e-4
-        assert np.abs(state_o - state_t.numpy()).max() < 1e-4 * max(1.0, np.abs(state_o).max())
+        # the state is a decayed sum over the steps so far: its error grows with i + 1 terms
+        tol = {"n": max(TINY.w_m * TINY.mfcc_dim, i + 1), "layers": TINY.retention.layers + 2}
+        assert_f32_close(logits_o, logits_t, **tol, what=f"step {i} logits, onnxruntime vs torch")
+        assert_f32_close(state_o, state_t, **tol, what=f"step {i} state, onnxruntime vs torch")
         prev = logits_t.argmax(-1)
 
 

@@ -10,6 +10,7 @@ import torch
 
 from speechact.model.errors import InputError
 from speechact.model.vqvae import VQVAE, Quantizer, VQVAEConfig
+from tests.model.tolerance import assert_f32_close, torch_reductions
 
 CFG = VQVAEConfig(num_points=20, num_codes=32, code_dim=16, width=32, w_m=4, enc_blocks=1, dec_blocks=2)
 
@@ -77,7 +78,10 @@ def test_decode_step_equals_parallel_decode_for_any_chunking(seed):
         assert cache.shape == (2, m.cache_size)
         parts.append(frames)
         i += n
-    torch.testing.assert_close(torch.cat(parts, 1), whole, atol=1e-5, rtol=0)
+    # float32 rounding only (tests/model/tolerance.py), sized by the decoder's own layers
+    assert_f32_close(
+        torch.cat(parts, 1), whole, **torch_reductions(m.decoder), what="stepped vs whole decode"
+    )
 
 
 def test_decode_step_rejects_a_cache_of_the_wrong_size():
