@@ -1,4 +1,5 @@
-"""Simulated MIT-mode CAN motors answering on python-can's ``virtual`` interface.
+"""Simulated MIT-mode CAN motors answering on python-can's ``virtual`` interface (in-process)
+or, for another process on this machine, its ``udp_multicast`` interface kept to this host.
 
 Each motor behaves like mini-cheetah-style firmware (T-Motor / CubeMars AK, Damiao DM-J):
 
@@ -19,11 +20,26 @@ Faults (same spec as the Dynamixel chain, ``sim.faults``): ``silent`` (no replie
 until a clear frame after the fault ends), ``crc`` (malformed replies: wrong length), ``late``
 (replies delayed by ``value`` ms), ``vanish`` (the whole bus goes quiet, as when the adapter or
 cable is lost).
+
+Transport over ``udp_multicast`` (``host_local_udp``): python-can binds its UDP port on every
+address and sends with hop limit / TTL 1, which is one router hop onto the local network. The
+bank's own socket is narrowed after python-can opens it: hop limit / TTL 0 (its replies never
+leave this machine, whatever the group), a kernel socket filter that drops every datagram not
+addressed to a multicast group (the unicast datagrams the wildcard bind would accept from any
+host), and IPV6/IP_MULTICAST_ALL off (only its own group). With an interface-local IPv6 group
+(``ff01::/16``, the ``mock-bus`` default) the kernel also keeps the other side's frames on this
+machine: it never sends them on a network interface nor accepts them from one.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ipaddress
 import math
+import os
+import socket
+import struct
+import sys
 import threading
 import time
 import uuid
@@ -101,12 +117,78 @@ class SimMitMotor:
         )
 
 
+# -- keeping python-can's udp_multicast socket to this host (Linux socket options) ----------------
+
+UDP_MULTICAST_PORT = 43113  # python-can's udp_multicast default, which the `stream` side uses
+SO_ATTACH_FILTER = 26
+IP_MULTICAST_ALL = 49
+IPV6_MULTICAST_ALL = 29
+_NET = -0x100000  # SKF_NET_OFF: classic BPF loads relative to the IP header
+_LDB, _RSH, _AND, _JEQ, _RET = 0x30, 0x74, 0x54, 0x15, 0x06
+
+
+def _bpf(code: int, jt: int, jf: int, k: int) -> bytes:
+    return struct.pack("HBBI", code, jt, jf, k & 0xFFFFFFFF)
+
+
+# Accept a datagram only when its IP destination is multicast (ff00::/8 or 224.0.0.0/4).
+MULTICAST_ONLY_FILTER = b"".join(
+    (
+        _bpf(_LDB, 0, 0, _NET + 0),  # 0: A = first byte of the IP header
+        _bpf(_RSH, 0, 0, 4),  # 1: A = IP version
+        _bpf(_JEQ, 0, 2, 6),  # 2: IPv6 ? 3 : 5
+        _bpf(_LDB, 0, 0, _NET + 24),  # 3: A = first byte of the IPv6 destination
+        _bpf(_JEQ, 4, 5, 0xFF),  # 4: ff00::/8 ? accept : drop
+        _bpf(_JEQ, 0, 4, 4),  # 5: IPv4 ? 6 : drop
+        _bpf(_LDB, 0, 0, _NET + 16),  # 6: A = first byte of the IPv4 destination
+        _bpf(_AND, 0, 0, 0xF0),  # 7
+        _bpf(_JEQ, 0, 1, 0xE0),  # 8: 224.0.0.0/4 ? accept : drop
+        _bpf(_RET, 0, 0, 0xFFFF),  # 9: accept (up to 64 KiB)
+        _bpf(_RET, 0, 0, 0),  # 10: drop
+    )
+)
+
+
+def is_interface_local(group: str) -> bool:
+    """True for an IPv6 multicast group of interface-local scope (``ff01::/16``, scope 1):
+    the kernel never sends it on, nor accepts it from, a network interface."""
+    try:
+        a = ipaddress.ip_address(group.split("%")[0])
+    except ValueError:
+        return False
+    return a.version == 6 and a.is_multicast and (a.packed[1] & 0x0F) == 1
+
+
+def host_local_udp(bus: can.BusABC) -> None:
+    """Narrow a python-can ``udp_multicast`` bus's socket to this host (module docstring):
+    hop limit 0, multicast datagrams only, its own group only. Linux; elsewhere only the hop
+    limit is set (python-can's own argument)."""
+    sock = socket.socket(fileno=os.dup(bus.fileno()))
+    try:
+        v6 = sock.family == socket.AF_INET6
+        if sys.platform.startswith("linux"):
+            program = ctypes.create_string_buffer(MULTICAST_ONLY_FILTER)
+            fprog = struct.pack("@HP", len(MULTICAST_ONLY_FILTER) // 8, ctypes.addressof(program))
+            sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
+            if v6:
+                sock.setsockopt(socket.IPPROTO_IPV6, IPV6_MULTICAST_ALL, 0)
+            else:
+                sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+        if v6:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 0)
+        else:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    finally:
+        sock.close()  # the duplicate descriptor; python-can's own stays open
+
+
 class MitMotorBank:
     """MIT motors on one virtual CAN channel, served by a background thread.
 
     motors: [(id, model name, reply id)]. ``interface``/``channel``: the python-can bus to serve
     on: ``virtual`` (in-process; a unique channel name is made when not given) or, to reach
-    another process on this machine, ``udp_multicast`` with a multicast group as the channel.
+    another process on this machine, ``udp_multicast`` with a multicast group as the channel
+    (on ``port``), its socket kept to this host by ``host_local_udp``.
     """
 
     def __init__(
@@ -119,8 +201,10 @@ class MitMotorBank:
         initial_rad: dict[int, float] | None = None,
         schedule: FaultSchedule | None = None,
         clock=time.monotonic,
+        port: int = UDP_MULTICAST_PORT,
     ) -> None:
         self.interface = interface
+        self.port = port
         self.channel = channel or f"speechact-mock-{uuid.uuid4().hex[:8]}"
         self.motors: dict[int, SimMitMotor] = {}
         for mid, model, reply_id in motors:
@@ -142,7 +226,16 @@ class MitMotorBank:
         self.counts: dict[str, int] = {}
 
     def start(self) -> MitMotorBank:
-        self._bus = can.Bus(interface=self.interface, channel=self.channel, receive_own_messages=False)
+        if self.interface == "udp_multicast":
+            # hop_limit=0 is python-can's own argument; host_local_udp narrows the rest.
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, port=self.port, hop_limit=0)
+            try:
+                host_local_udp(self._bus)
+            except BaseException:
+                self._bus.shutdown()
+                raise
+        else:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, receive_own_messages=False)
         self._t0 = self._clock()
         self._thread = threading.Thread(target=self._run, name="sim-mit-motors", daemon=False)
         self._thread.start()

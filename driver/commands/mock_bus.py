@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import sys
 import time
 
@@ -14,8 +15,15 @@ Serve the robot's buses from protocol-level simulators, so that your own setup (
 
 - a Dynamixel bus becomes a chain of simulated X-series servos answering Protocol 2.0 on a
   pseudo-terminal: open the printed path like a U2D2 (dynamixel-sdk, Dynamixel Wizard...);
-- a CAN bus becomes simulated MIT-mode motors on python-can's udp_multicast interface (reachable
-  from other processes on this machine): use --bus can:udp_multicast:GROUP.
+- a CAN bus becomes simulated MIT-mode motors on python-can's udp_multicast interface, for
+  other processes on this machine: use --bus can:udp_multicast:GROUP. The default GROUP is an
+  interface-local IPv6 group (ff01::/16), which the kernel never sends on or accepts from a
+  network, and the mock's own socket sends with hop limit 0 and takes only multicast datagrams.
+  The other side (stream, with python-can's defaults) binds UDP port 43113 on every address:
+  a host that can reach this machine's port 43113 can still send datagrams to that process
+  (firewall the port on an untrusted network). A GROUP other than ff01::/16 also carries
+  stream's frames onto the local network (python-can sends with TTL / hop limit 1): mock-bus
+  warns when given one.
 
 With --preview OUT.png --motion REC.npz it serves nothing: it runs the recording through the
 retargeting and the safety filter and draws the commands the robot would get.
@@ -33,11 +41,36 @@ fault SPEC (comma-separated KIND[:ID][=VALUE][@START[-END]], seconds since the m
 examples:
   speechact mock-bus --robot config/robots/dxl_upper_body.yaml
   speechact mock-bus --robot config/robots/dxl_upper_body.yaml --faults silent:3@5-8,vanish@12-13
-  speechact mock-bus --robot config/robots/can_mit_arms.yaml --can-channel 239.74.163.2
+  speechact mock-bus --robot config/robots/can_mit_arms.yaml --can-channel ff01::5350:4143:55
   speechact mock-bus --robot config/robots/dxl_upper_body.yaml --motion take.npz --preview take.png
 """
 
-DEFAULT_CAN_GROUP = "239.74.163.2"
+DEFAULT_CAN_GROUP = "ff01::5350:4143:54"  # interface-local scope: stays on this machine
+
+
+def check_can_group(group: str) -> str | None:
+    """Refuse a --can-channel that is not a multicast address; return a warning (or None) saying
+    whether the traffic stays on this machine."""
+    from speechact.sim.mit_motors import is_interface_local
+
+    try:
+        a = ipaddress.ip_address(group)
+    except ValueError:
+        raise InputError(
+            f"--can-channel {group!r}: expected a multicast IP address, e.g. {DEFAULT_CAN_GROUP}"
+        ) from None
+    if not a.is_multicast:
+        raise InputError(
+            f"--can-channel {group}: not a multicast address (IPv6 ff00::/8 or IPv4 224.0.0.0/4), "
+            f"e.g. {DEFAULT_CAN_GROUP}"
+        )
+    if is_interface_local(group):
+        return None
+    return (
+        f"warning: --can-channel {group} is not an interface-local IPv6 group (ff01::/16): the "
+        "frames `stream` sends to it leave this machine (python-can's TTL / hop limit 1) and hosts "
+        f"on the local network can send frames to it; the default {DEFAULT_CAN_GROUP} stays here"
+    )
 
 
 def register(sub) -> None:
@@ -55,7 +88,7 @@ def register(sub) -> None:
         "--can-channel",
         default=DEFAULT_CAN_GROUP,
         metavar="GROUP",
-        help=f"udp_multicast group for CAN buses (default {DEFAULT_CAN_GROUP})",
+        help=f"udp_multicast group for CAN buses (default {DEFAULT_CAN_GROUP}, interface-local: see above)",
     )
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.add_argument("--motion", metavar="REC.npz", help="with --preview: the recording to preview")
@@ -75,14 +108,20 @@ def run(args) -> int:
     if args.duration is not None and args.duration <= 0:
         raise InputError(f"--duration must be > 0 seconds, got {args.duration}")
     FaultSchedule.parse(args.faults)
+    if any(b.kind == "can" for b in robot.buses):
+        note = check_can_group(args.can_channel)
+        if note:
+            print(note, file=sys.stderr, flush=True)
     return _serve(robot, args)
 
 
 def _serve(robot, args) -> int:
+    import can
+
     from speechact.driver.stream import SIGNAL_EXIT, Terminated, sigterm_raises
     from speechact.sim.dxl_chain import chain_for_robot
     from speechact.sim.faults import FaultSchedule
-    from speechact.sim.mit_motors import motors_for_robot
+    from speechact.sim.mit_motors import is_interface_local, motors_for_robot
 
     mocks = []
     try:
@@ -99,12 +138,21 @@ def _serve(robot, args) -> int:
                     flush=True,
                 )
             else:
-                bank = motors_for_robot(
-                    robot, b.name, schedule=sched, interface="udp_multicast", channel=args.can_channel
-                ).start()
+                try:
+                    bank = motors_for_robot(
+                        robot, b.name, schedule=sched, interface="udp_multicast", channel=args.can_channel
+                    ).start()
+                except (can.CanError, OSError) as e:
+                    why = " ".join(f"{e} {e.__cause__ or ''}".split())
+                    raise InputError(
+                        f"can bus {b.name!r}: cannot open udp_multicast:{args.can_channel} ({why}); "
+                        "without IPv6 multicast, pass an IPv4 group such as --can-channel 239.74.163.2 "
+                        "(its traffic reaches the local network)"
+                    ) from None
                 mocks.append(bank)
                 print(
-                    f"can bus {b.name!r}: {len(bank.motors)} MIT motors on udp_multicast:{args.can_channel}\n"
+                    f"can bus {b.name!r}: {len(bank.motors)} MIT motors on udp_multicast:{args.can_channel}"
+                    f"{' (interface-local group)' if is_interface_local(args.can_channel) else ''}\n"
                     f"  try: speechact stream --motion REC.npz --robot {args.robot} "
                     f"--bus can:udp_multicast:{args.can_channel}",
                     flush=True,

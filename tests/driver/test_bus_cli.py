@@ -106,7 +106,7 @@ def test_mock_bus_serves_a_chain_that_another_process_can_scan(capsys):
 
 
 def test_mock_bus_serves_mit_motors_over_udp_multicast():
-    group = f"239.74.{random.randint(1, 250)}.{random.randint(1, 250)}"
+    group = f"ff01::5350:{random.randint(1, 0xFFFF):x}"  # interface-local: the test stays on this machine
     robot = load_robot(CAN)
     proc, _ = _serve(CAN, "--duration", "30", "--can-channel", group)
     bus = CanMitBus(
