@@ -399,6 +399,31 @@ class RealReference:
         )
 
 
+def load_real_reference(paths: Sequence[str | Path], body) -> RealReference:
+    """Real motion to compare with: each path is a BEAT2-layout ``.npz`` (the whole recording) or
+    a BEAT2 folder (its train split: for a flat folder of takes, the first 80 % of each take,
+    as training uses it). Joints without the root translation, like every body metric."""
+    from speechact.model.data.beat2 import scan_beat2
+    from speechact.model.data.motion import load_motion_npz
+
+    clips, names = [], []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            train = [t for t in scan_beat2(p) if t.split == "train"]
+            if not train:
+                raise InputError(f"{p}: no takes in the train split to use as real motion")
+            for take in train:
+                clips.append(joints_of(body, Motion.from_dict(take.load())))
+            names.append(f"{p} (train split, {len(train)} takes)")
+        else:
+            clips.append(joints_of(body, Motion.from_dict(load_motion_npz(p))))
+            names.append(str(p))
+    if not clips:
+        raise InputError("no real motion given")
+    return RealReference.from_joints(clips, "; ".join(names))
+
+
 def motion_measures(clips: Sequence[tuple[np.ndarray, np.ndarray]], reference: RealReference | None) -> dict:
     """The issue #11 measures of one motion, given as clips of ((T, 55, 3) joints, (T,) speech
     mask), each clip generated from its own start (code windows from its frame 0).
@@ -752,11 +777,14 @@ def evaluate_dataset(
     seed: int = 0,
     temperature: float = 0.0,
     progress: bool = True,
+    reference: RealReference | None = None,
 ) -> tuple[dict, dict]:
     """Generate motion for every test clip and score it against the ground truth.
 
     The motion comes from ``generate(audio, seed) -> dict`` when given, else from the model in
     ``model_dir`` through :func:`runtime_generate` (clip ``i`` is generated with ``seed + i``).
+    ``reference``: the real motion for the log-kinetic FID and the wrist-acceleration ratio
+    (default: the test clips' ground truth).
     """
     from tqdm import tqdm
 
@@ -834,7 +862,8 @@ def evaluate_dataset(
             onsets_first = onsets
     t_min = min(p["joints"].shape[0] for p in per["ground_truth"])
     real_feats = np.stack([p["features"] for p in per["ground_truth"]])
-    reference = RealReference.from_joints([p["joints"] for p in per["ground_truth"]], "ground truth")
+    if reference is None:
+        reference = RealReference.from_joints([p["joints"] for p in per["ground_truth"]], "ground truth")
     rows = {}
     for k in ROWS:
         ps = per[k]

@@ -94,10 +94,10 @@ def register(sub) -> None:
     )
     ds.add_argument(
         "--real",
-        metavar="Y.npz",
+        metavar="Y.npz|DIR",
         action="append",
-        help="real motion (BEAT2 layout) for FID_lk and the wrist acceleration ratio; repeatable "
-        "(default: --gt)",
+        help="real motion for FID_lk and the wrist acceleration ratio: a BEAT2-layout .npz, or a BEAT2 "
+        "folder (its train split); repeatable (default: the ground truth)",
     )
     o = p.add_argument_group("common")
     o.add_argument(
@@ -199,12 +199,10 @@ def _run_clip(args, body, face):
 def _reference(args, body):
     """The --real files as a RealReference (None without --real)."""
     from speechact.model import evaluate
-    from speechact.model.data.motion import load_motion_npz
 
     if not args.real:
         return None
-    clips = [evaluate.joints_of(body, evaluate.Motion.from_dict(load_motion_npz(Path(p)))) for p in args.real]
-    return evaluate.RealReference.from_joints(clips, "--real " + " ".join(args.real))
+    return evaluate.load_real_reference(args.real, body)
 
 
 def _run_generate(args, body, face):
@@ -303,6 +301,7 @@ def run(args) -> int:
             seed=args.seed,
             temperature=args.temperature,
             progress=not args.quiet,
+            reference=_reference(args, body),
         )
     elif mode == "generate":
         report, plot = _run_generate(args, body, face)

@@ -340,7 +340,7 @@ def test_cli_scores_the_bundled_model_on_the_noise_clip(tmp_path):
     )
     assert rc == 0
     report = json.loads(out.read_text())
-    assert report["inputs"]["noise_test"] and report["real_reference"].startswith("--real")
+    assert report["inputs"]["noise_test"] and report["real_reference"] == str(TAKE2.with_suffix(".npz"))
     row = report["rows"]["generated"]
     for m in evaluate.MOTION_KEYS:
         assert m in row
@@ -348,3 +348,22 @@ def test_cli_scores_the_bundled_model_on_the_noise_clip(tmp_path):
     kinds = [p["kind"] for p in report["noise_test"]["parts"]]
     assert kinds.count("speech") == 6 and "keyboard_clicks" in kinds
     assert report["duration_s"] == pytest.approx(10.0 + 20.0, abs=0.05)
+
+
+def test_a_data_folder_as_real_reference_is_its_train_split(flat_data):
+    body = load_body_model()
+    ref = evaluate.load_real_reference([flat_data], body)
+    assert "train split, 2 takes" in ref.source
+    assert ref.features.shape == (2 * 13, 15)  # 8 s of each slice: 2 s windows every 0.5 s
+    report, _ = evaluate.evaluate_dataset(
+        flat_data,
+        generate=lambda a, s: {"poses": np.zeros((60, 165))},
+        clip_s=2.0,
+        progress=False,
+        reference=ref,
+    )
+    gt_row = report["rows"]["ground_truth"]
+    assert report["real_reference"] == ref.source
+    assert gt_row["fid_lk"] > 1.0 and gt_row["wrist_acc_ratio"] != pytest.approx(1.0)  # tails vs the rest
+    with pytest.raises(InputError, match="not found"):
+        evaluate.load_real_reference([flat_data / "missing.npz"], body)
