@@ -12,7 +12,8 @@ of one line: the file, the line and column, where in the document (``joints[2] (
 
 Anchors and aliases themselves are allowed: the document may expand to at most
 ``MAX_EXPANDED_NODES`` values, counted with aliases expanded, which a config never approaches
-(a 14-joint robot has about 400) and which bounds the work of every consumer.
+(a 14-joint robot has about 400) and which bounds the work of every consumer; a document
+stops being read as soon as it passes that count.
 """
 
 from __future__ import annotations
@@ -25,8 +26,11 @@ import yaml
 
 from speechact.model.errors import InputError
 
-MAX_FILE_BYTES = 1_000_000  # a robot description is ~5 kB; 1 MB parses in about a second
-MAX_EXPANDED_NODES = 100_000  # values in the document with every alias expanded
+# Pure-Python PyYAML parses dense YAML at roughly 50-150 kB/s (libyaml's CSafeLoader is not used:
+# deep nesting crashes it), so the caps bound the work to about a second. A robot description
+# is ~5 kB and ~400 values, a training recipe ~2 kB.
+MAX_FILE_BYTES = 256 * 1024
+MAX_EXPANDED_NODES = 20_000  # values in the document with every alias expanded
 MAX_DEPTH = 64  # nesting of mappings and sequences
 
 INT_TAG = "tag:yaml.org,2002:int"
@@ -46,6 +50,9 @@ class StrictLoader(yaml.SafeLoader):
         self._size: dict[int, int] = {}  # id(node) -> values under it, aliases expanded
         self._parent: dict[int, tuple[yaml.Node | None, Any]] = {}  # id(node) -> (parent, index)
         self._stack: list[tuple[yaml.Node | None, Any]] = []  # (parent, index) of nodes being composed
+        # Values so far, aliases expanded: each node counts 1 when composed, each alias the size
+        # of what it refers to. It ends as the root's expanded size, so it can stop a file early.
+        self._expanded = 0
 
     # -- composing: depth, alias expansion, duplicate keys ------------------------------------
 
@@ -59,7 +66,9 @@ class StrictLoader(yaml.SafeLoader):
                     "structure); a config must be a tree",
                     problem_mark=event.start_mark,
                 )
-            return super().compose_node(parent, index)
+            node = super().compose_node(parent, index)
+            self._count(self._size[id(node)], event.start_mark)
+            return node
         if len(self._stack) >= MAX_DEPTH:
             raise StrictYamlError(
                 problem=f"nested more than {MAX_DEPTH} levels deep", problem_mark=self.peek_event().start_mark
@@ -76,15 +85,18 @@ class StrictLoader(yaml.SafeLoader):
             children = node.value
         else:
             children = []
-        size = 1 + sum(self._size[id(c)] for c in children)
-        if size > MAX_EXPANDED_NODES:
+        self._size[id(node)] = 1 + sum(self._size[id(c)] for c in children)
+        self._count(1, node.start_mark)
+        return node
+
+    def _count(self, values: int, mark) -> None:
+        self._expanded += values
+        if self._expanded > MAX_EXPANDED_NODES:
             raise StrictYamlError(
                 problem=f"the document expands to more than {MAX_EXPANDED_NODES} values (aliases "
                 "expanded); a config needs far fewer",
-                problem_mark=node.start_mark,
+                problem_mark=mark,
             )
-        self._size[id(node)] = size
-        return node
 
     def compose_mapping_node(self, anchor):
         node = super().compose_mapping_node(anchor)
@@ -212,7 +224,7 @@ def load_yaml_file(path: str | Path, *, what: str = "config", max_bytes: int = M
             size = os.fstat(f.fileno()).st_size
             if size > max_bytes:
                 raise InputError(
-                    f"{path}: {what} is {size} bytes; at most {max_bytes} ({max_bytes / 1e6:g} MB) are read"
+                    f"{path}: {what} is {size} bytes; at most {max_bytes} ({max_bytes / 1024:g} KiB) are read"
                 )
             data = f.read(max_bytes + 1)  # a pipe or a growing file has no size to trust
     except FileNotFoundError:
@@ -222,7 +234,9 @@ def load_yaml_file(path: str | Path, *, what: str = "config", max_bytes: int = M
     except OSError as e:
         raise InputError(f"{path}: cannot read {what} ({e.strerror or e})") from None
     if len(data) > max_bytes:
-        raise InputError(f"{path}: {what} is over {max_bytes} bytes; at most {max_bytes / 1e6:g} MB are read")
+        raise InputError(
+            f"{path}: {what} is over {max_bytes} bytes ({max_bytes / 1024:g} KiB), the most that is read"
+        )
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as e:

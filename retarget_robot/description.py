@@ -597,7 +597,7 @@ def _as_int(where: str, key: str, value) -> int:
 def load_robot(path: str | Path) -> Robot:
     """Read and validate a robot description YAML.
 
-    Read with ``speechact.model.strict_yaml.load_yaml_file``: at most 1 MB of UTF-8, no key
+    Read with ``speechact.model.strict_yaml.load_yaml_file``: at most 256 KiB of UTF-8, no key
     twice, no octal (``010``) or base-60 numbers, aliases bounded. Every value is checked
     strictly (a number in quotes, ``true`` where a number belongs, are errors). Any problem is
     an ``InputError`` of one line naming the file, the joint (or bus, or section) and the key.

@@ -56,3 +56,11 @@ def test_training_recipe_with_a_duplicate_key_is_refused(tmp_path):
     assert "seed: 0\nseed: 1\n" in p.read_text()
     with pytest.raises(InputError, match=r"recipe.yaml: line \d+, column 1: key 'seed' appears twice"):
         load_recipe(p)
+
+
+def test_a_long_document_stops_being_read_at_the_value_cap():
+    text = "items:\n" + "  - {a: 1}\n" * 20_000  # 220 kB, 60k values: under the size cap
+    msg = _err(text)
+    assert "expands to more than 20000 values" in msg
+    line = int(msg.split("line ")[1].split(",")[0])
+    assert line < 8_000, msg  # it stopped about a third of the way in, not after the whole file

@@ -292,7 +292,7 @@ def test_billion_laughs_is_refused_quickly(tmp_path):
     t0 = time.perf_counter()
     msg = _text_error(p)
     assert time.perf_counter() - t0 < 1.0
-    assert "expands to more than 100000 values" in msg
+    assert "expands to more than 20000 values" in msg
 
 
 def test_recursive_alias_and_deep_nesting(tmp_path):
@@ -325,4 +325,4 @@ def test_file_size_is_capped_before_parsing(tmp_path):
     t0 = time.perf_counter()
     msg = _text_error(p)
     assert time.perf_counter() - t0 < 0.5
-    assert "at most 1000000 (1 MB) are read" in msg
+    assert "at most 262144 (256 KiB) are read" in msg
