@@ -12,7 +12,7 @@ Score generated motion the way the SpeechAct paper does, next to the ground trut
 and two baselines (one mean pose held still; random codebook codes, or when no model is given
 the named substitute "gt_segments_shuffled"), print a table and write a JSON report.
 
-Two ways to run it:
+Three ways to run it:
 
   one recording:  speechact eval --pred gen.npz --audio speech.wav [--gt real.npz]
       FID_k and Div-out use fixed windows of the clip (--window-s every --hop-s for FID_k;
@@ -22,11 +22,11 @@ Two ways to run it:
       generates for every 10 s clip of the test split (through speechact.model.runtime) and
       scores the clips against their ground truth.
   a model, one audio file:  speechact eval --model DIR --audio speech.wav [--gt real.npz]
-      [--noise-test] [--real take.npz ...]
+      [--noise-test] [--real take.npz|BEAT2_DIR ...]
       generates for the audio and scores it as one recording; --noise-test first builds the
       room-noise clip from the speech (stretches of digital silence, pink noise at -60 and
       -50 dBFS, mains hum, keyboard clicks between its pieces), --real gives real motion to
-      compare with when there is no --gt (unseen speech).
+      compare with (a folder: its train split) instead of --gt, e.g. for unseen speech.
 
 Metrics (constants in the report under "constants"):
   FID_k      Frechet distance of kinetic features (per joint: horizontal and vertical kinetic
