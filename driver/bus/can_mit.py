@@ -395,13 +395,7 @@ class CanMitBus(Bus):
         ``TORQUE_OFF_ROUNDS`` rounds; a motor's reply is its confirmation. Returns who never
         confirmed (every motor when the interface is gone)."""
         left = list(self._motors.values())
-        if not self._connected and not self._closed:
-            try:  # a bus that went quiet may still carry frames to motors that cannot answer
-                self._connect()
-            except BusDisconnected:
-                pass
-        self.torque_off_sent = False
-        if not self._connected:
+        if not self._reopen_for_torque_off():
             return tuple(m.name for m in left)
         try:
             for _ in range(TORQUE_OFF_ROUNDS):

@@ -511,13 +511,7 @@ class DynamixelBus(Bus):
         A servo in a hardware-error state has torque off already; it confirms like the others.
         """
         unconfirmed = list(self._servos.values())
-        if not self._connected and not self._closed:
-            try:  # the port may be back (a replugged adapter): one try, no waiting
-                self._connect()
-            except BusDisconnected:
-                pass
-        self.torque_off_sent = False
-        if not self._connected:
+        if not self._reopen_for_torque_off():
             return tuple(s.name for s in unconfirmed)
         addr = ADDR["torque_enable"]
         try:
