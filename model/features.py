@@ -34,6 +34,21 @@ to the whole file's maximum and therefore not causal. The floor, 1e-8 in power (
 below the quietest 0.1 % of mel-band energies in the real speech under tests/data (about -62 dB;
 speech peaks reach +35..+47 dB in these units), so it only bounds digital silence and the
 zero padding at the ends.
+
+Onset channel
+-------------
+With ``onset: true`` each frame gets one more value after its ``n_mfcc`` coefficients: the
+half-wave-rectified spectral flux of the same log-mel frame the MFCC are computed from,
+
+    onset_n = (1 / n_mels) * sum_m max(0, L_n[m] - L_{n-1}[m])        (dB)
+
+where ``L_n[m] = 10 log10(max(mel power, log_floor_power))`` is band m of frame n, and
+``L_{-1}[m] = 10 log10(log_floor_power)`` (-80 dB: the stream starts in silence). It rises where
+energy appears (syllable and word onsets, the beats gesture follows) and is 0 in steady sound
+and in decays. It is causal (frame n uses frames n-1 and n only), computed in float64 from the
+log-mel frames in the stream order, so any chunking of the samples gives the same values, and
+the mean over bands keeps its scale independent of ``n_mels`` (0 in silence, about 1-10 dB at
+speech onsets, at most 80 + the loudest band's dB for a click after digital silence).
 """
 
 from __future__ import annotations
@@ -65,6 +80,8 @@ class MfccConfig:
     log_floor_power: fixed floor of the mel power before 10*log10 (no file-relative clamp).
     preemphasis: coefficient a of y[t] = x[t] - a x[t-1] (0 = off; x[-1] = 0).
     dct_type: 2 (the only one supported); dct_norm: "ortho" | None (unscaled DCT-II, x2 as scipy).
+    onset: append the onset strength (see the module docstring) as value ``n_mfcc`` of every
+    frame, so frames have ``num_features = n_mfcc + 1`` values (False: ``n_mfcc``, as before).
     """
 
     n_mfcc: int = 64
@@ -79,6 +96,7 @@ class MfccConfig:
     preemphasis: float = 0.0
     dct_type: int = 2
     dct_norm: str | None = "ortho"
+    onset: bool = False
 
     def __post_init__(self) -> None:
         def bad(name: str, expected: str) -> InputError:
@@ -119,6 +137,8 @@ class MfccConfig:
             raise bad("dct_type", "2")
         if self.dct_norm not in _DCT_NORMS:
             raise bad("dct_norm", f"one of {_DCT_NORMS}")
+        if not isinstance(self.onset, bool):
+            raise bad("onset", "true or false")
 
     def to_dict(self) -> dict:
         """Plain JSON-able dict of every field."""
@@ -138,6 +158,11 @@ class MfccConfig:
             return cls(**d)
         except InputError as e:
             raise InputError(f"{source}: {e}") from e
+
+    @property
+    def num_features(self) -> int:
+        """Values per frame: ``n_mfcc``, plus 1 with the onset channel."""
+        return self.n_mfcc + int(self.onset)
 
     @property
     def window_offset_samples(self) -> int:
@@ -252,7 +277,7 @@ def hann_window(length: int) -> np.ndarray:
 class MfccStream:
     """Incremental MFCC: ``push`` samples in any chunking, get the frames that became complete.
 
-    ``push(samples) -> (k, n_mfcc) float32``: the frames whose window's last sample has now
+    ``push(samples) -> (k, num_features) float32``: the frames whose window's last sample has now
     arrived (k may be 0). ``flush() -> (k, n_mfcc)``: the remaining frames up to
     ``num_frames(total samples)``, their windows padded with zeros past the end; the stream is
     then finished until ``reset()``. Memory is bounded whatever the input length (long pushes
@@ -300,6 +325,8 @@ class MfccStream:
         self._received = 0
         self._next = 0
         self._last_x = 0.0  # previous input sample, for pre-emphasis
+        # log-mel of the previous frame, for the onset channel (frame -1: silence at the floor)
+        self._prev_logmel = np.full(self.cfg.n_mels, 10.0 * np.log10(self.cfg.log_floor_power))
         self._finished = False
 
     @property
@@ -348,7 +375,7 @@ class MfccStream:
     def _join(self, parts: list[np.ndarray]) -> np.ndarray:
         parts = [p for p in parts if p.shape[0]]
         if not parts:
-            return np.zeros((0, self.cfg.n_mfcc), np.float32)
+            return np.zeros((0, self.cfg.num_features), np.float32)
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def _append(self, x: np.ndarray, count: bool = True) -> None:
@@ -397,13 +424,19 @@ class MfccStream:
             mel[:, self._mel_empty] = 0.0
             np.maximum(mel, self.cfg.log_floor_power, out=mel)
             logmel = 10.0 * np.log10(mel)  # (k, M) dB
-            parts.append((logmel @ self._dct).astype(np.float32))  # (k, K)
+            coeffs = logmel @ self._dct  # (k, K)
+            if self.cfg.onset:
+                prev = np.concatenate([self._prev_logmel[None], logmel[:-1]])  # (k, M)
+                flux = np.maximum(logmel - prev, 0.0).mean(axis=1)  # (k,) dB
+                self._prev_logmel = logmel[-1].copy()
+                coeffs = np.concatenate([coeffs, flux[:, None]], axis=1)  # (k, K + 1)
+            parts.append(coeffs.astype(np.float32))
             self._next = n1
         return self._join(parts)
 
 
 def mfcc_frames(samples: np.ndarray, cfg: MfccConfig | None = None) -> np.ndarray:
-    """Offline MFCC of a whole clip: (floor(len * 30 / 16000), n_mfcc) float32.
+    """Offline MFCC of a whole clip: (floor(len * 30 / 16000), num_features) float32.
 
     Exactly ``MfccStream(cfg).push(samples)`` followed by ``flush()``; the last frames' windows
     see zeros past the end of the audio (see the module docstring).

@@ -44,7 +44,7 @@ def _chunked(x: np.ndarray, sizes: list[int], cfg: MfccConfig | None = None) -> 
     while i < x.shape[0]:
         k = sizes[j % len(sizes)]
         got = stream.push(x[i : i + k])
-        assert got.dtype == np.float32 and got.shape[1] == stream.cfg.n_mfcc
+        assert got.dtype == np.float32 and got.shape[1] == stream.cfg.num_features
         i, j = i + k, j + 1
         out.append(got)
         assert stream.samples_received == min(i, x.shape[0])
@@ -266,3 +266,53 @@ def test_features_need_neither_torch_nor_librosa():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+ONSET = MfccConfig(onset=True)
+
+
+def test_onset_channel_is_chunk_invariant_and_leaves_the_mfcc_alone():
+    """onset: a 65th value per frame, the same for any chunking; the 64 coefficients are unchanged."""
+    x = SPEECH[: 3 * 16000]
+    plain, with_onset = mfcc_frames(x), mfcc_frames(x, ONSET)
+    assert with_onset.shape == (plain.shape[0], 65) and ONSET.num_features == 65
+    np.testing.assert_array_equal(with_onset[:, :64], plain)
+    for sizes in ([1, 533, 7], [4000], [160, 320]):
+        np.testing.assert_array_equal(_chunked(x, sizes, ONSET), with_onset)
+
+
+def test_onset_is_the_rectified_log_mel_flux():
+    """Hand-computed from the formula: silence -> 0; a tone switched on -> one large positive value
+    at its first frames, then ~0 while it holds, and 0 (not negative) when it stops."""
+    rate = 16000
+    t = np.arange(rate) / rate
+    x = np.zeros(2 * rate, np.float32)
+    x[rate // 2 : rate // 2 + rate] = 0.3 * np.sin(2 * np.pi * 440.0 * t)  # 0.5 s .. 1.5 s
+    onset = mfcc_frames(x, ONSET)[:, -1]
+    assert onset.min() >= 0.0
+    assert np.all(onset[:10] == 0.0)  # digital silence: every band at the floor, no flux
+    start = int(0.5 * 30)
+    peak = int(np.argmax(onset))
+    assert abs(peak - start) <= 3 and onset[peak] > 10.0  # dB averaged over the 256 bands
+    assert np.all(onset[start + 5 : start + 25] < 0.05 * onset[peak])  # steady tone: no flux
+    assert np.all(onset[int(1.5 * 30) + 3 :] < 1e-3)  # after the stop: decays are rectified away
+    # the formula, on the log-mel frames recovered exactly: with n_mfcc = n_mels the orthonormal
+    # DCT is invertible (its inverse is its transpose)
+    from speechact.model.features import dct_matrix
+
+    full = MfccConfig(n_mfcc=256, onset=True)
+    feats = mfcc_frames(x, full).astype(np.float64)
+    basis = dct_matrix(full)
+    np.testing.assert_allclose(basis @ basis.T, np.eye(256), atol=1e-12)
+    logmel = feats[:, :256] @ basis.T  # (T, 256) dB
+    prev = np.vstack([np.full((1, 256), 10 * np.log10(full.log_floor_power)), logmel[:-1]])
+    want = np.maximum(logmel - prev, 0.0).mean(axis=1)
+    np.testing.assert_allclose(feats[:, 256], want, atol=2e-3)  # float32 coefficients
+    np.testing.assert_allclose(feats[:, 256], onset, atol=1e-6)  # independent of n_mfcc
+
+
+def test_onset_config_round_trip():
+    assert MfccConfig.from_dict(ONSET.to_dict()) == ONSET
+    assert MfccConfig.from_dict({}).onset is False  # metadata written before the onset channel
+    with pytest.raises(InputError, match=r"MfccConfig.onset = 'yes': expected true or false"):
+        MfccConfig(onset="yes")
