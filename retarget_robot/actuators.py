@@ -1,10 +1,13 @@
 """Actuator models as plain data, and the unit conversions between radians and wire integers.
 
-Two families:
+Three families:
 
 - ``DynamixelModel``: a position servo on Dynamixel Protocol 2.0. Angles go to the wire as
   ticks: ``tick = centre_tick + angle_rad * ticks_per_rev / (2 pi)``. For the X series that is
   4096 ticks per revolution, centre 2048 (0.088 deg per tick).
+- ``FeetechModel``: a Feetech serial-bus servo (STS/SMS or SCS series, ``retarget_robot.
+  feetech_table``). The same tick mapping over the model's range: STS3215 = 4096 ticks per
+  360 deg, centre 2048; SCS0009 = 1024 ticks over 300 deg, centre 512.
 - ``MitModel``: a quasi-direct-drive actuator in "MIT mode" (mini-cheetah firmware, T-Motor AK,
   CubeMars AK, Damiao DM-J). Every command is 8 bytes: position 16 bits, velocity 12, kp 12,
   kd 12, feed-forward torque 12, each a linear map of a per-model range onto the unsigned
@@ -67,6 +70,69 @@ class DynamixelModel:
 
 
 @dataclass(frozen=True)
+class FeetechModel:
+    """A Feetech serial-bus servo model in position servo mode.
+
+    series: "sts", "sms" (little-endian, STS/SMS control table) or "scs" (big-endian).
+    resolution: ticks over ``range_deg`` (the angle the ticks 0..resolution-1 span).
+    """
+
+    name: str
+    model_number: int
+    series: str = "sts"
+    resolution: int = 4096
+    range_deg: float = 360.0
+    no_load_speed_rad_s: float = 4.7  # the simulator's top speed when Goal Speed is 0
+    kind: str = "feetech"
+
+    def __post_init__(self) -> None:
+        from speechact.retarget_robot.feetech_table import SERIES
+
+        if self.series not in SERIES:
+            raise InputError(
+                f"model {self.name!r}: series {self.series!r} unknown; expected one of {sorted(SERIES)}"
+            )
+        if self.resolution < 2:
+            raise InputError(f"model {self.name!r}: resolution must be >= 2, got {self.resolution}")
+        if not 0 < self.range_deg <= 360:
+            raise InputError(f"model {self.name!r}: range_deg must be in (0, 360], got {self.range_deg}")
+        if self.no_load_speed_rad_s <= 0:
+            raise InputError(f"model {self.name!r}: no_load_speed_rad_s must be > 0")
+
+    @property
+    def min_tick(self) -> int:
+        return 0
+
+    @property
+    def max_tick(self) -> int:
+        return self.resolution - 1
+
+    @property
+    def centre_tick(self) -> int:
+        return self.resolution // 2
+
+    @property
+    def rad_per_tick(self) -> float:
+        return math.radians(self.range_deg) / self.resolution
+
+    @property
+    def protocol_end(self) -> int:
+        """The byte order scservo_sdk needs for this model (``PacketHandler(protocol_end)``)."""
+        from speechact.retarget_robot.feetech_table import SERIES
+
+        return SERIES[self.series].protocol_end
+
+    def rad_to_ticks(self, angle_rad: float) -> int:
+        """Servo angle (rad, 0 = centre) -> goal position ticks, rounded, clipped to the tick range."""
+        t = round(self.centre_tick + angle_rad / self.rad_per_tick)
+        return int(min(max(t, self.min_tick), self.max_tick))
+
+    def ticks_to_rad(self, ticks: int) -> float:
+        """Present position ticks -> servo angle (rad, 0 = centre)."""
+        return (int(ticks) - self.centre_tick) * self.rad_per_tick
+
+
+@dataclass(frozen=True)
 class MitModel:
     """An MIT-mode CAN actuator: the ranges its 8-byte command and its reply are scaled to.
 
@@ -111,6 +177,16 @@ DYNAMIXEL_MODELS: dict[str, DynamixelModel] = {
     )
 }
 
+# Feetech model numbers (Model Number, address 3) and no-load speeds from the vendor's figures:
+# STS3215 0.222 s/60 deg at 7.4 V (the SO-100/SO-101 arm servo), SCS0009 0.1 s/60 deg at 6 V.
+FEETECH_MODELS: dict[str, FeetechModel] = {
+    m.name: m
+    for m in (
+        FeetechModel("sts3215", 777, "sts", no_load_speed_rad_s=4.7),
+        FeetechModel("scs0009", 1284, "scs", resolution=1024, range_deg=300.0, no_load_speed_rad_s=10.4),
+    )
+}
+
 MIT_MODELS: dict[str, MitModel] = {
     m.name: m
     for m in (
@@ -123,7 +199,11 @@ MIT_MODELS: dict[str, MitModel] = {
     )
 }
 
-ACTUATOR_MODELS: dict[str, DynamixelModel | MitModel] = {**DYNAMIXEL_MODELS, **MIT_MODELS}
+ACTUATOR_MODELS: dict[str, DynamixelModel | FeetechModel | MitModel] = {
+    **DYNAMIXEL_MODELS,
+    **FEETECH_MODELS,
+    **MIT_MODELS,
+}
 
 # Damiao state nibble (first reply byte, high 4 bits); codes >= 8 are faults.
 DAMIAO_STATES: dict[int, str] = {

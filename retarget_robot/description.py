@@ -1,7 +1,7 @@
 """Robot descriptions: ``config/robots/*.yaml`` -> frozen, validated dataclasses.
 
-A description names the buses (a Dynamixel chain on a serial port, or MIT-mode motors on a CAN
-interface), the safety settings, and one entry per joint: which servo (bus, id, model), where
+A description names the buses (a Dynamixel or Feetech chain on a serial port, or MIT-mode
+motors on a CAN interface), the safety settings, and one entry per joint: which servo (bus, id, model), where
 its angle comes from in the SMPL-X pose (``source``), how that angle maps to the servo
 (``sign * scale * source + offset_rad``), and its limits and neutral angle. All angles are the
 *servo's* angles in radians, 0 = the servo's centre tick (Dynamixel) or zero position (MIT).
@@ -43,11 +43,15 @@ from speechact.retarget_robot.actuators import (
     ACTUATOR_MODELS,
     MIT_REPLY_FORMATS,
     DynamixelModel,
+    FeetechModel,
     MitModel,
 )
 from speechact.retarget_robot.dynamixel_table import BAUD_RATES, BUS_WATCHDOG_UNIT_MS
+from speechact.retarget_robot.feetech_table import BAUD_RATES as FEETECH_BAUD_RATES
 
-BUS_KINDS = ("dynamixel", "can")
+BUS_KINDS = ("dynamixel", "feetech", "can")
+# Which actuator kind each bus kind drives.
+BUS_ACTUATOR = {"dynamixel": "dynamixel", "feetech": "feetech", "can": "mit"}
 EULER_AXES = "XYZ"
 DIRECTION_QUANTITIES = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
 ARMS = ("left", "right")
@@ -183,11 +187,11 @@ def parse_source(raw, where: str) -> Source:
 
 @dataclass(frozen=True)
 class BusConfig:
-    """One bus. Dynamixel: ``port``, ``baud``. CAN: ``interface``, ``channel``, ``bitrate``.
+    """One bus. Dynamixel, Feetech: ``port``, ``baud``. CAN: ``interface``, ``channel``, ``bitrate``.
 
     control_hz: rate of the control loop on this bus (frames are interpolated up to it).
     bus_watchdog_ms: Dynamixel Bus Watchdog (98), multiple of 20 ms, 0 = off: servos stop by
-        themselves this long after the host goes quiet.
+        themselves this long after the host goes quiet (Feetech servos have none).
     latency_timer_ms: the USB adapter's latency timer (FTDI default 16 ms; set 1 ms on Linux
         through /sys/bus/usb-serial/devices/ttyUSB*/latency_timer for fast loops); used for the
         status-packet timeout.
@@ -233,6 +237,15 @@ class BusConfig:
             if wd < 0 or wd % BUS_WATCHDOG_UNIT_MS or wd > 127 * BUS_WATCHDOG_UNIT_MS:
                 raise InputError(
                     f"{w}: key 'bus_watchdog_ms' must be 0 (off) or a multiple of 20 up to 2540, got {wd}"
+                )
+            _finite(w, "latency_timer_ms", self.latency_timer_ms, positive=True)
+            if int(self.read_every) < 1:
+                raise InputError(f"{w}: key 'read_every' must be >= 1, got {self.read_every}")
+        elif self.kind == "feetech":
+            if self.baud not in FEETECH_BAUD_RATES:
+                raise InputError(
+                    f"{w}: key 'baud' must be one of {list(FEETECH_BAUD_RATES)} (what scservo_sdk opens), "
+                    f"got {self.baud}"
                 )
             _finite(w, "latency_timer_ms", self.latency_timer_ms, positive=True)
             if int(self.read_every) < 1:
@@ -286,7 +299,7 @@ class JointConfig:
     name: str
     bus: str
     id: int
-    model: DynamixelModel | MitModel
+    model: DynamixelModel | FeetechModel | MitModel
     source: Source
     min_rad: float
     max_rad: float
@@ -299,6 +312,7 @@ class JointConfig:
     kp: float | None = None
     kd: float | None = None
     reply_id: int | None = None
+    homing_offset_ticks: int | None = None  # Feetech STS/SMS Homing Offset (31), e.g. from LeRobot
 
     def __post_init__(self) -> None:
         w = f"joint {self.name!r}"
@@ -339,13 +353,20 @@ class JointConfig:
             for key in ("kp", "kd", "reply_id"):
                 if getattr(self, key) is not None:
                     raise InputError(f"{w}: key {key!r} only applies to MIT-mode (CAN) models")
+            vendor = "Feetech" if isinstance(self.model, FeetechModel) else "Dynamixel"
             if not 0 <= self.id <= 252:
-                raise InputError(f"{w}: key 'id' must be a Dynamixel id in 0..252, got {self.id}")
+                raise InputError(f"{w}: key 'id' must be a {vendor} id in 0..252, got {self.id}")
+        h = self.homing_offset_ticks
+        if h is not None:
+            if not isinstance(self.model, FeetechModel) or self.model.series == "scs":
+                raise InputError(f"{w}: key 'homing_offset_ticks' only applies to Feetech STS/SMS models")
+            if not -2047 <= h <= 2047:
+                raise InputError(f"{w}: key 'homing_offset_ticks' must be in -2047..2047, got {h}")
 
     @property
     def reachable_rad(self) -> tuple[float, float]:
         m = self.model
-        if isinstance(m, DynamixelModel):
+        if isinstance(m, (DynamixelModel, FeetechModel)):
             return m.ticks_to_rad(m.min_tick), m.ticks_to_rad(m.max_tick)
         return -m.p_max_rad, m.p_max_rad
 
@@ -388,7 +409,7 @@ class Robot:
             if j.bus not in bus_names:
                 raise InputError(f"joint {j.name!r}: key 'bus' names {j.bus!r}; buses are {bus_names}")
             bus = self.bus(j.bus)
-            want = "dynamixel" if bus.kind == "dynamixel" else "mit"
+            want = BUS_ACTUATOR[bus.kind]
             if j.model.kind != want:
                 raise InputError(
                     f"joint {j.name!r}: key 'model': {j.model.name!r} is a {j.model.kind} actuator "
@@ -411,6 +432,18 @@ class Robot:
         for b in self.buses:
             if not any(j.bus == b.name for j in self.joints):
                 raise InputError(f"bus {b.name!r} has no joints")
+        # scservo_sdk keeps the byte order in a module global (PacketHandler(end)): one process
+        # talks either to STS/SMS servos (little-endian) or to SCS servos (big-endian), not both.
+        feetech = [j for j in self.joints if isinstance(j.model, FeetechModel)]
+        ends = {j.model.protocol_end for j in feetech}
+        if len(ends) > 1:
+            a = next(j for j in feetech if j.model.protocol_end == 0)
+            b = next(j for j in feetech if j.model.protocol_end == 1)
+            raise InputError(
+                f"joint {b.name!r}: key 'model': {b.model.name} (SCS, big-endian) cannot share a process "
+                f"with joint {a.name!r}'s {a.model.name} (STS/SMS, little-endian): scservo_sdk has one "
+                "byte order per process; drive them from two processes"
+            )
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -452,9 +485,11 @@ class Robot:
         return Robot(self.name, tuple(buses), self.joints, self.safety, self.path)
 
 
-TOP_KEYS = ("name", "description", "models", "buses", "safety", "defaults", "joints")
+TOP_KEYS = ("name", "description", "calibration", "models", "buses", "safety", "defaults", "joints")
 JOINT_KEYS = tuple(_allowed(JointConfig))
-DEFAULT_KEYS = tuple(k for k in JOINT_KEYS if k not in ("name", "id", "source", "reply_id"))
+DEFAULT_KEYS = tuple(
+    k for k in JOINT_KEYS if k not in ("name", "id", "source", "reply_id", "homing_offset_ticks")
+)
 
 
 def _check_keys(where: str, raw: dict, allowed) -> None:
@@ -483,7 +518,7 @@ def _typed(where: str, cls, raw: dict) -> dict:
     return out
 
 
-def _build_model(name: str, raw: dict) -> DynamixelModel | MitModel:
+def _build_model(name: str, raw: dict) -> DynamixelModel | FeetechModel | MitModel:
     w = f"models: {name!r}"
     if not isinstance(raw, dict):
         raise InputError(f"{w}: expected a mapping, got {_shown(raw)}")
@@ -493,13 +528,18 @@ def _build_model(name: str, raw: dict) -> DynamixelModel | MitModel:
         if "model_number" not in raw:
             raise InputError(f"{w}: key 'model_number' is required for a Dynamixel model")
         return DynamixelModel(name=name, **_typed(w, DynamixelModel, raw))
+    if kind == "feetech":
+        _check_keys(w, raw, ["kind", *(k for k in _allowed(FeetechModel) if k not in ("name", "kind"))])
+        if "model_number" not in raw:
+            raise InputError(f"{w}: key 'model_number' is required for a Feetech model")
+        return FeetechModel(name=name, **_typed(w, FeetechModel, raw))
     if kind == "mit":
         _check_keys(w, raw, ["kind", *(k for k in _allowed(MitModel) if k not in ("name", "kind"))])
         m = MitModel(name=name, **_typed(w, MitModel, raw))
         if m.reply not in MIT_REPLY_FORMATS:
             raise InputError(f"{w}: key 'reply' must be one of {sorted(MIT_REPLY_FORMATS)}")
         return m
-    raise InputError(f"{w}: key 'kind' must be 'dynamixel' or 'mit', got {kind!r}")
+    raise InputError(f"{w}: key 'kind' must be 'dynamixel', 'feetech' or 'mit', got {kind!r}")
 
 
 def robot_from_dict(raw: dict, *, path: Path | None = None) -> Robot:
@@ -532,6 +572,11 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         _check_keys(f"bus {bname!r}", braw, bus_keys)
         if "kind" not in braw:
             raise InputError(f"bus {bname!r}: key 'kind' is required ({' or '.join(BUS_KINDS)})")
+        if braw.get("kind") == "feetech" and "bus_watchdog_ms" in braw:
+            raise InputError(
+                f"bus {bname!r}: key 'bus_watchdog_ms': Feetech servos have no bus watchdog "
+                "(the bus guard turns torque off if the stream dies)"
+            )
         kw = dict(braw)
         for ik in ("baud", "bitrate", "bus_watchdog_ms", "read_every", "timeout_ticks"):
             if ik in kw:
@@ -579,13 +624,27 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
             raise InputError(f"{w}: key 'model': unknown model {mname!r}; known: {sorted(models)}")
         merged["model"] = models[mname]
         merged["id"] = _as_int(w, "id", merged["id"])
-        if merged.get("reply_id") is not None:
-            merged["reply_id"] = _as_int(w, "reply_id", merged["reply_id"])
+        for ik in ("reply_id", "homing_offset_ticks"):
+            if merged.get(ik) is not None:
+                merged[ik] = _as_int(w, ik, merged[ik])
         merged["source"] = parse_source(jraw.get("source"), w)
         if not isinstance(merged["bus"], str):
             raise InputError(f"{w}: key 'bus' must be a bus name (a string), got {_shown(merged['bus'])}")
         joints.append(JointConfig(**merged))
-    return Robot(raw["name"], tuple(buses), tuple(joints), safety, path)
+    robot = Robot(raw["name"], tuple(buses), tuple(joints), safety, path)
+    calibration = raw.get("calibration")
+    if calibration is not None:
+        if not isinstance(calibration, str) or not calibration:
+            raise InputError(
+                f"key 'calibration' must be a path to a LeRobot calibration JSON, got {_shown(calibration)}"
+            )
+        from speechact.retarget_robot.calibration import apply_lerobot_calibration
+
+        cal = Path(calibration).expanduser()
+        if not cal.is_absolute() and path is not None:
+            cal = Path(path).parent / cal
+        robot = apply_lerobot_calibration(robot, cal)
+    return robot
 
 
 def _as_int(where: str, key: str, value) -> int:

@@ -30,13 +30,7 @@ The pty is reached through a stable symlink (``path``) so that reconnecting work
 from __future__ import annotations
 
 import math
-import os
-import pty
-import select
-import tempfile
-import threading
 import time
-import tty
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,6 +47,7 @@ from speechact.retarget_robot.dynamixel_table import (
     Register,
 )
 from speechact.sim.faults import FaultSchedule
+from speechact.sim.pty_chain import PtyChain
 
 _PH = Protocol2PacketHandler()  # only its CRC and byte-stuffing routines are used
 
@@ -61,7 +56,6 @@ INST_SYNC_READ, INST_SYNC_WRITE, INST_STATUS = 0x82, 0x83, 0x55
 BROADCAST = 0xFE
 ERR_RESULT_FAIL, ERR_INSTRUCTION, ERR_CRC, ERR_RANGE, ERR_LENGTH, ERR_LIMIT, ERR_ACCESS = 1, 2, 3, 4, 5, 6, 7
 HW_OVERLOAD, HW_OVERHEAT = 1 << 5, 1 << 2
-SERVO_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late")
 
 _BY_ADDRESS: dict[int, Register] = {}
 for _r in REGISTERS:
@@ -247,13 +241,17 @@ class SimServo:
         self.velocity_ticks_s = want
 
 
-class DxlChain:
-    """Servos behind one pseudo-terminal, served by a background thread.
+class DxlChain(PtyChain):
+    """Servos behind one pseudo-terminal, served by a background thread (``sim.pty_chain``).
 
     servos: {id: model name}. initial_rad: optional {id: starting angle} (servos are not
     usually at their centre when a program starts). Use as a context manager, or ``start()``
     and ``close()``. ``path`` is the device path to open (a symlink to the current pty).
     """
+
+    link_prefix = "speechact-dxl-"
+    link_name = "ttyDXL0"
+    thread_name = "sim-dxl-chain"
 
     def __init__(
         self,
@@ -274,177 +272,7 @@ class DxlChain:
                 s.position_ticks = float(m.rad_to_ticks(initial_rad[sid]))
                 s.factory_reset(keep_position=True)
             self.servos[sid] = s
-        self.schedule = schedule or FaultSchedule()
-        self._clock = clock
-        self._own_dir = link_dir is None
-        self._dir = Path(link_dir) if link_dir else Path(tempfile.mkdtemp(prefix="speechact-dxl-"))
-        self.path = str(self._dir / "ttyDXL0")
-        self._lock = threading.RLock()
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._t0 = clock()
-        self._vanished = False
-        self._port_wanted: bool | None = None
-        self._port_applied = threading.Event()
-        self.counts: dict[str, int] = {}
-        self.goal_log: list[tuple[float, int, int]] | None = None  # (t, id, ticks) when recording
-
-    # ----- lifecycle
-    def start(self) -> DxlChain:
-        self._open_pty()
-        self._t0 = self._clock()
-        for s in self.servos.values():
-            s.last_packet_s = self._t0
-        self._thread = threading.Thread(target=self._run, name="sim-dxl-chain", daemon=False)
-        self._thread.start()
-        return self
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
-        self._close_pty()
-        try:
-            Path(self.path).unlink(missing_ok=True)
-            if self._own_dir:
-                self._dir.rmdir()
-        except OSError:
-            pass
-
-    def __enter__(self) -> DxlChain:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def _open_pty(self) -> None:
-        master, slave = pty.openpty()
-        tty.setraw(slave)
-        self._master, self._slave = master, slave
-        link = Path(self.path)
-        tmp = link.with_name(link.name + ".new")
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to(os.ttyname(slave))
-        os.replace(tmp, link)
-
-    def _close_pty(self) -> None:
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-        self._master = self._slave = None
-
-    # ----- faults
-    def set_fault(self, kind: str, servo_id: int, active: bool = True, value: float = 0.0) -> None:
-        """Turn a servo fault on or off (``late``: ``value`` ms of reply delay)."""
-        if kind not in SERVO_FAULTS:
-            raise ValueError(f"unknown servo fault {kind!r}; known: {SERVO_FAULTS}")
-        with self._lock:
-            s = self.servos[servo_id]
-            if active:
-                s.faults[kind] = value
-            else:
-                s.faults.pop(kind, None)
-
-    def vanish(self, wait: bool = True) -> None:
-        """The port disappears (USB unplugged): the pty closes and its path goes away."""
-        self._request_port(False, wait)
-
-    def restore(self, wait: bool = True) -> None:
-        """The port comes back (a new pty behind the same path)."""
-        self._request_port(True, wait)
-
-    def _request_port(self, present: bool, wait: bool) -> None:
-        # Only the serving thread opens and closes the pty, so it never reads a descriptor
-        # number that was closed and reused by someone else in between.
-        self._port_applied.clear()
-        self._port_wanted = present
-        if wait and self._thread is not None:
-            self._port_applied.wait(timeout=2.0)
-
-    def _apply_port(self) -> None:
-        wanted = self._port_wanted
-        if wanted is None:
-            return
-        self._port_wanted = None
-        if not wanted and not self._vanished:
-            self._vanished = True
-            self._close_pty()
-            Path(self.path).unlink(missing_ok=True)
-            self._count("vanish")
-        elif wanted and self._vanished:
-            self._open_pty()
-            self._vanished = False
-            self._count("restore")
-        self._port_applied.set()
-
-    @property
-    def vanished(self) -> bool:
-        return self._vanished
-
-    def _apply_schedule(self, t: float) -> None:
-        for kind, target, value, active in self.schedule.changes(t):
-            if kind == "vanish":
-                self._port_wanted = not active
-            elif target is None:
-                for sid in self.servos:
-                    self.set_fault(kind, sid, active, value)
-            elif target in self.servos:
-                self.set_fault(kind, target, active, value)
-
-    # ----- serving
-    def _count(self, key: str) -> None:
-        self.counts[key] = self.counts.get(key, 0) + 1
-
-    def _run(self) -> None:
-        buf = bytearray()
-        last = self._clock()
-        while not self._stop.is_set():
-            now = self._clock()
-            with self._lock:
-                self._apply_schedule(now - self._t0)
-                self._apply_port()
-                for s in self.servos.values():
-                    s.update(now, now - last)
-                master = self._master
-            last = now
-            if master is None:
-                buf.clear()
-                self._stop.wait(0.005)
-                continue
-            try:
-                ready, _, _ = select.select([master], [], [], 0.002)
-                if not ready:
-                    continue
-                chunk = os.read(master, 4096)
-            except OSError:
-                self._stop.wait(0.005)
-                continue
-            buf.extend(chunk)
-            while True:
-                pkt = self._take_packet(buf)
-                if pkt is None:
-                    break
-                with self._lock:
-                    replies = self._handle(pkt, self._clock())
-                for delay_s, data in replies:
-                    if delay_s > 0:
-                        time.sleep(delay_s)
-                    self._send(data)
-
-    def _send(self, data: bytes) -> None:
-        fd = self._master
-        if fd is None or not data:
-            return
-        try:
-            os.write(fd, data)
-        except OSError:
-            pass
+        super().__init__(schedule=schedule, link_dir=link_dir, clock=clock)
 
     @staticmethod
     def _take_packet(buf: bytearray) -> bytes | None:
@@ -476,12 +304,6 @@ class DxlChain:
             self._count("crc_corrupted")
         delay = s.faults.get("late", 0.0) / 1000.0 if "late" in s.faults else 0.0
         return delay, bytes(pkt)
-
-    def _answering(self, sid: int) -> SimServo | None:
-        s = self.servos.get(sid)
-        if s is None or "silent" in s.faults:
-            return None
-        return s
 
     def _handle(self, pkt: bytes, now: float) -> list[tuple[float, bytes]]:
         """One instruction packet -> the status packets to send (with their delays)."""
@@ -588,17 +410,6 @@ class DxlChain:
     def goals_rad(self) -> dict[int, float]:
         with self._lock:
             return {sid: s.model.ticks_to_rad(s.get("goal_position")) for sid, s in self.servos.items()}
-
-    def torque(self) -> dict[int, bool]:
-        with self._lock:
-            return {sid: s.torque_on for sid, s in self.servos.items()}
-
-    def register(self, servo_id: int, name: str) -> int:
-        with self._lock:
-            return self.servos[servo_id].get(name)
-
-    def elapsed_s(self) -> float:
-        return self._clock() - self._t0
 
 
 def chain_for_robot(robot, bus_name: str | None = None, **kw) -> DxlChain:

@@ -13,7 +13,7 @@ decide what happens: a Dynamixel's Bus Watchdog stops it *at its last goal with 
 - ``Guard.release()`` after the stream's own shutdown: writes ``done``; the guard exits quietly.
 - If the pipe reaches end-of-file without ``done``, the streaming process is gone: the guard
   opens each port (the dead process's handle is closed by the kernel), sends torque-off --
-  Dynamixel: a broadcast write of Torque Enable = 0 and one write per id, repeated; MIT CAN: the
+  Dynamixel, Feetech: a broadcast write of Torque Enable = 0 and one write per id, repeated; MIT CAN: the
   exit-mode frame to every motor, repeated -- prints one line per bus on stderr and exits 1.
 
 It cannot bring the robot to neutral (no trajectory is safe without knowing where the servos
@@ -37,7 +37,8 @@ READY = "ready"
 
 @dataclass(frozen=True)
 class GuardTarget:
-    """One bus for the guard: ``kind`` "dynamixel" (port, baud) or "can" (interface, channel)."""
+    """One bus for the guard: ``kind`` "dynamixel" / "feetech" (port, baud; Feetech: ``series``)
+    or "can" (interface, channel)."""
 
     kind: str
     ids: tuple[int, ...]
@@ -46,6 +47,7 @@ class GuardTarget:
     interface: str | None = None
     channel: str | None = None
     bitrate: int | None = None
+    series: str | None = None
 
 
 class Guard:
@@ -100,12 +102,29 @@ class Guard:
 # ------------------------------------------------------------------ the guard process
 def _dynamixel_torque_off(t: dict) -> tuple[int, list[int]]:
     """Broadcast + per-id Torque Enable = 0; returns (rounds sent, ids that confirmed)."""
-    from dynamixel_sdk import BROADCAST_ID, COMM_SUCCESS, PacketHandler, PortHandler
+    import dynamixel_sdk
 
     from speechact.retarget_robot.dynamixel_table import BY_NAME
 
-    addr = BY_NAME["torque_enable"].address
-    port = PortHandler(t["port"])
+    return _serial_torque_off(
+        t, dynamixel_sdk, 2.0, BY_NAME["torque_enable"].address, lambda error: not error & 0x7F
+    )
+
+
+def _feetech_torque_off(t: dict) -> tuple[int, list[int]]:
+    """The same on scservo_sdk (a status packet with error bits still confirms: torque is off)."""
+    import scservo_sdk
+
+    from speechact.retarget_robot.feetech_table import SERIES
+
+    series = SERIES[t.get("series") or "sts"]
+    addr = series.by_name["torque_enable"].address
+    return _serial_torque_off(t, scservo_sdk, series.protocol_end, addr, lambda error: True)
+
+
+def _serial_torque_off(t: dict, sdk, protocol, addr: int, accepted) -> tuple[int, list[int]]:
+    """Broadcast + per-id write of 0 at ``addr`` with a Dynamixel-style SDK module."""
+    port = sdk.PortHandler(t["port"])
     deadline = time.monotonic() + OPEN_RETRY_S
     while True:
         try:
@@ -116,17 +135,17 @@ def _dynamixel_torque_off(t: dict) -> tuple[int, list[int]]:
         if time.monotonic() > deadline:
             return 0, []
         time.sleep(0.05)
-    ph = PacketHandler(2.0)
+    ph = sdk.PacketHandler(protocol)
     confirmed: set[int] = set()
     sent = 0
     try:
         for _ in range(ROUNDS):
-            ph.write1ByteTxOnly(port, BROADCAST_ID, addr, 0)
+            ph.write1ByteTxOnly(port, sdk.BROADCAST_ID, addr, 0)
             sent += 1
             for sid in t["ids"]:
                 if sid not in confirmed:
                     result, error = ph.write1ByteTxRx(port, sid, addr, 0)
-                    if result == COMM_SUCCESS and not error & 0x7F:
+                    if result == sdk.COMM_SUCCESS and accepted(error):
                         confirmed.add(sid)
     except OSError:
         pass
@@ -180,6 +199,7 @@ def _serve() -> int:
     # Import everything the emergency path needs now, while nothing is urgent.
     import can  # noqa: F401
     import dynamixel_sdk  # noqa: F401
+    import scservo_sdk  # noqa: F401
 
     print(READY, flush=True)
     sys.stdout.close()
@@ -188,8 +208,10 @@ def _serve() -> int:
             return 0
     # End of file without "done": the streaming process is gone.
     for t in targets:
-        where = t["port"] if t["kind"] == "dynamixel" else f"{t['interface']}:{t['channel']}"
-        fn = _dynamixel_torque_off if t["kind"] == "dynamixel" else _can_torque_off
+        serial = t["kind"] in ("dynamixel", "feetech")
+        where = t["port"] if serial else f"{t['interface']}:{t['channel']}"
+        fns = {"dynamixel": _dynamixel_torque_off, "feetech": _feetech_torque_off}
+        fn = fns.get(t["kind"], _can_torque_off)
         try:
             sent, confirmed = fn(t)
         except Exception as e:  # one bus failing must not stop the others
@@ -197,7 +219,7 @@ def _serve() -> int:
             print(f"speechact guard: {where}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
         if not sent:
             what = "could not open the port: torque is still ON"
-        elif t["kind"] == "dynamixel":
+        elif serial:
             what = f"torque off sent to ids {t['ids']} ({len(confirmed)} confirmed)"
         else:
             what = f"exit-MIT-mode sent to ids {t['ids']} ({len(confirmed)} replied)"

@@ -1,10 +1,12 @@
 """The robot sink: MotionFrames -> retarget -> safety filter -> bus, at each bus's control rate.
 
-``speechact stream ... --robot ROBOT.yaml [--bus mock|dynamixel:PORT[@BAUD]|can:INTERFACE:CHANNEL]``
-(``--bus`` overrides the port or channel in the YAML; ``--bus mock`` serves the robot's buses
-from the protocol-level mocks in ``speechact.sim`` in-process: a Protocol 2.0 chain on a
-pseudo-terminal for Dynamixel buses, MIT motors on python-can's virtual interface for CAN
-buses; ``--bus-faults SPEC`` injects faults into them, see ``speechact.sim.faults``).
+``speechact stream ... --robot ROBOT.yaml [--bus SPEC]``, SPEC = ``mock``,
+``dynamixel:PORT[@BAUD]``, ``feetech:PORT[@BAUD]`` or ``can:INTERFACE:CHANNEL`` (``--bus``
+overrides the port or channel in the YAML; ``--bus mock`` serves the robot's buses from the
+protocol-level mocks in ``speechact.sim`` in-process: a Protocol 2.0 chain on a pseudo-terminal
+for Dynamixel buses, an SCS/STS chain on one for Feetech buses, MIT motors on python-can's
+virtual interface for CAN buses; ``--bus-faults SPEC`` injects faults into them, see
+``speechact.sim.faults``).
 
 Threads: ``write(frame)`` only queues the frame (a full queue drops the oldest). A retarget
 thread turns frames into joint targets (``retarget_robot.retarget``; arm directions need joint
@@ -152,6 +154,9 @@ def build_buses(
     """Bus objects for a robot and a ``--bus`` spec: ({bus name: Bus}, {bus name: started mock})."""
     from speechact.driver.bus.can_mit import CanMitBus
     from speechact.driver.bus.dynamixel import DynamixelBus
+    from speechact.driver.bus.feetech import FeetechBus
+
+    serial_bus = {"dynamixel": DynamixelBus, "feetech": FeetechBus}
 
     buses: dict[str, Bus] = {}
     mocks: dict[str, object] = {}
@@ -163,10 +168,9 @@ def build_buses(
                 "override a single-bus robot (set each port in the YAML instead)"
             )
         b = robot.buses[0]
-        want = "dynamixel" if spec.kind == "dynamixel" else "can"
-        if b.kind != want:
+        if b.kind != spec.kind:
             raise InputError(f"--bus {spec.kind}:...: robot {robot.name!r}'s bus {b.name!r} is {b.kind}")
-        if spec.kind == "dynamixel":
+        if spec.kind in serial_bus:
             robot = robot.with_bus(b.name, port=spec.port, **({"baud": spec.baud} if spec.baud else {}))
         else:
             robot = robot.with_bus(b.name, interface=spec.interface, channel=spec.channel)
@@ -178,12 +182,15 @@ def build_buses(
                 from speechact.sim.faults import FaultSchedule
 
                 sched = FaultSchedule.parse(faults)
-                if b.kind == "dynamixel":
-                    from speechact.sim.dxl_chain import chain_for_robot
+                if b.kind in serial_bus:
+                    if b.kind == "dynamixel":
+                        from speechact.sim.dxl_chain import chain_for_robot
+                    else:
+                        from speechact.sim.feetech_chain import chain_for_robot
 
                     chain = chain_for_robot(robot, b.name, initial_rad=init, schedule=sched).start()
                     mocks[b.name] = chain
-                    buses[b.name] = DynamixelBus(
+                    buses[b.name] = serial_bus[b.kind](
                         b,
                         joints,
                         port=chain.path,
@@ -203,8 +210,8 @@ def build_buses(
                         reply_timeout_ms=MOCK_REPLY_TIMEOUT_MS,
                         **opts,
                     )
-            elif b.kind == "dynamixel":
-                buses[b.name] = DynamixelBus(b, joints, **opts)
+            elif b.kind in serial_bus:
+                buses[b.name] = serial_bus[b.kind](b, joints, **opts)
             else:
                 buses[b.name] = CanMitBus(b, joints, **opts)
     except BaseException:
@@ -221,6 +228,8 @@ def guard_target(bus: Bus):
     ids = tuple(bus.servo_ids)
     if bus.kind == "dynamixel":
         return GuardTarget("dynamixel", ids, port=bus.port_name, baud=bus.baud)
+    if bus.kind == "feetech":
+        return GuardTarget("feetech", ids, port=bus.port_name, baud=bus.baud, series=bus.series.name)
     return GuardTarget("can", ids, interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
 
 
@@ -333,7 +342,7 @@ class RobotSink:
                     joints,
                     self.robot.safety,
                     b.control_hz,
-                    read_every=b.read_every if b.kind == "dynamixel" else 1,
+                    read_every=b.read_every if b.kind != "can" else 1,
                     name=b.name,
                     clock=self._clock,
                 )

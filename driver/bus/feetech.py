@@ -1,0 +1,693 @@
+"""``FeetechBus``: Feetech STS/SMS (and SCS) serial-bus servos on the vendor's ``scservo_sdk``.
+
+- Goal positions go out as one GroupSyncWrite of Goal Position (42); present positions come back
+  from one Sync Read of Present Position (56): ``GroupSyncRead.txPacket`` and then ``readRx``
+  per servo, so that the error byte of every status packet is seen. A non-zero error byte (the
+  servo's status bits: voltage, angle, overheat, over-current, overload) triggers a read of the
+  Status register (65) and a ``ServoError`` with its bits.
+- ``open()`` pings every servo (bounded retries), checks its model number, turns torque off and
+  configures it: Return Delay Time (7) = 0, position servo mode, Min/Max Angle Limit from the
+  joint limits (a hardware backstop) and the Homing Offset from a calibration, all EEPROM and
+  written only when different, with the Lock register (55; SCS: 48) opened around the writes and
+  closed after them, then read back; Acceleration (41) and Goal Speed (46) from the joint's
+  limits times ``PROFILE_MARGIN`` (another backstop above the safety filter).
+- The byte order lives in a module global of scservo_sdk (``PacketHandler(protocol_end)``: 0 for
+  STS/SMS, 1 for SCS), so a bus serves one family and a description may not mix them.
+- Feetech servos have no reboot instruction and no bus watchdog: a servo that tripped a
+  protection (its torque is unloaded) is re-enabled once its Status reads clear; a process that
+  dies leaves the servos at their last goal with torque on, which the bus guard covers.
+- A servo that stops answering is reported (``BusTimeout``), dropped from the sync read and
+  probed at most one per ``PROBE_SPACING_S``; the port vanishing is retried every
+  ``reconnect_interval_s`` and given up after ``reconnect_timeout_s`` (``BusDisconnected``).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from scservo_sdk import (
+    BROADCAST_ID,
+    COMM_RX_CORRUPT,
+    COMM_SUCCESS,
+    SCS_HIBYTE,
+    SCS_LOBYTE,
+    SCS_MAKEWORD,
+    GroupSyncRead,
+    GroupSyncWrite,
+    PacketHandler,
+    PortHandler,
+)
+
+from speechact.driver.bus.base import (
+    Bus,
+    BusDisconnected,
+    BusError,
+    BusTimeout,
+    CorruptReply,
+    ReconnectTimer,
+    ServoError,
+)
+from speechact.driver.bus.serial_port import (
+    IO_ERRORS,
+    PROBE_SPACING_S,
+    LatencyTimer,
+    close_port,
+    open_port,
+    torque_off_rounds,
+)
+from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
+from speechact.retarget_robot.description import BusConfig, JointConfig
+from speechact.retarget_robot.feetech_table import (
+    SERIES,
+    decode_sign_magnitude,
+    encode_sign_magnitude,
+    rad_s2_to_acceleration,
+    rad_s_to_goal_speed,
+    status_names,
+)
+
+PROFILE_MARGIN = 1.25  # the servo's own speed / acceleration limits sit above the filter's
+POSITION_MODE = 0
+
+
+class FeetechPort(LatencyTimer, PortHandler):
+    """scservo_sdk's ``PortHandler`` with the adapter's latency timer as a parameter."""
+
+
+@dataclass
+class _Servo:
+    joint: JointConfig
+    model: FeetechModel
+    min_tick: int
+    max_tick: int
+    state: str = "ok"  # ok | silent | error
+    status_bits: int = 0
+    next_probe_s: float = 0.0
+    last_goal_ticks: int | None = None
+
+    @property
+    def id(self) -> int:
+        return self.joint.id
+
+    @property
+    def name(self) -> str:
+        return self.joint.name
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """One servo found by ``scan``."""
+
+    servo_id: int
+    model_number: int
+    model: str | None
+    firmware: str
+    position_rad: float | None
+    status: list[str]
+
+
+def _series_of(joints: Sequence[JointConfig]):
+    names = {j.model.series for j in joints}
+    ends = {SERIES[n].protocol_end for n in names}
+    if len(ends) != 1:
+        raise BusError("one Feetech bus cannot mix SCS (big-endian) and STS/SMS (little-endian) servos")
+    return SERIES["scs" if "scs" in names else "sts"]
+
+
+class FeetechBus(Bus):
+    """The joints of one Feetech bus. ``port``/``baud`` override the description's."""
+
+    kind = "feetech"
+
+    def __init__(
+        self,
+        cfg: BusConfig,
+        joints: Sequence[JointConfig],
+        *,
+        port: str | None = None,
+        baud: int | None = None,
+        latency_timer_ms: float | None = None,
+        retries: int = 2,
+        late_ms: float | None = None,
+        probe_interval_s: float = 0.5,
+        reconnect_interval_s: float = 0.25,
+        reconnect_timeout_s: float = 5.0,
+        clock=time.monotonic,
+    ) -> None:
+        super().__init__()
+        if cfg.kind != "feetech":
+            raise ValueError(f"bus {cfg.name!r} is {cfg.kind}, not feetech")
+        self.cfg = cfg
+        self.port_name = port or cfg.port
+        if not self.port_name:
+            raise ValueError(f"bus {cfg.name!r}: no port (set 'port' in the YAML or --bus feetech:PORT)")
+        self.baud = int(baud or cfg.baud)
+        self.latency_timer_ms = float(
+            latency_timer_ms if latency_timer_ms is not None else cfg.latency_timer_ms
+        )
+        self.retries = max(1, int(retries))
+        self.late_s = (late_ms if late_ms is not None else self.latency_timer_ms + 5.0) / 1000.0
+        self.probe_interval_s = probe_interval_s
+        self._clock = clock
+        self._reconnect = ReconnectTimer(reconnect_interval_s, reconnect_timeout_s, clock)
+        self.series = _series_of(joints)
+        regs = self.series.by_name
+        self._addr = {n: r.address for n, r in regs.items()}
+        self._sign = self.series.sign_bits
+        self._servos: dict[str, _Servo] = {}
+        for j in joints:
+            m = j.model
+            if not isinstance(m, FeetechModel):
+                raise ValueError(f"joint {j.name!r}: {m.name} is not a Feetech model")
+            lo = max(m.min_tick, math.ceil(m.centre_tick + j.min_rad / m.rad_per_tick - 1e-9))
+            hi = min(m.max_tick, math.floor(m.centre_tick + j.max_rad / m.rad_per_tick + 1e-9))
+            self._servos[j.name] = _Servo(j, m, lo, hi)
+        self.joint_names = tuple(self._servos)
+        self.servo_ids = tuple(s.id for s in self._servos.values())
+        self._lock = threading.RLock()
+        self._ph = PacketHandler(self.series.protocol_end)
+        self._port: FeetechPort | None = None
+        self._connected = False
+        self._torque_wanted = False
+        self._closed = False
+        self._sync_ids: tuple[int, ...] = ()
+        self._gsr: GroupSyncRead | None = None
+        self._next_probe_any_s = 0.0
+        self.stats = {
+            "sync_writes": 0,
+            "sync_reads": 0,
+            "fallback_reads": 0,
+            "retries": 0,
+            "eeprom_writes": 0,
+        }
+
+    # ----------------------------------------------------------------- connection
+    def _connect(self) -> None:
+        PacketHandler(self.series.protocol_end)  # the SDK's byte order is process-wide
+        self._port = open_port(FeetechPort(self.port_name, self.latency_timer_ms), self.baud)
+        self._connected = True
+        self._sync_ids = ()
+        self._gsr = None
+
+    def _drop_port(self) -> None:
+        port, self._port = self._port, None
+        self._connected = False
+        close_port(port)
+
+    def _lost(self, e: BaseException) -> None:
+        """The port failed mid-transaction: report once, close it, retry in ``poll``."""
+        if self._connected:
+            self.log.fault(BusDisconnected(f"{self.port_name}: port lost ({type(e).__name__}: {e})"))
+            self._reconnect.lost()
+        self._drop_port()
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    def open(self) -> None:
+        """Connect, ping and configure every servo; raises if any servo is missing or faulty."""
+        with self._lock:
+            self._closed = False
+            self._connect()
+            self._reconnect.back()
+            try:
+                self._check_models()
+                for s in self._servos.values():
+                    self._configure(s, eeprom=True)
+                    if s.status_bits:
+                        names = status_names(s.status_bits)
+                        raise ServoError(
+                            f"joint {s.name!r} id {s.id}: status {names} ({s.status_bits:#04x}) at start; "
+                            "clear the cause (power supply, load, temperature) and start again",
+                            bits=s.status_bits,
+                            names=names,
+                            joint=s.name,
+                            servo_id=s.id,
+                        )
+                    s.state = "ok"
+            except BaseException:
+                self._drop_port()
+                raise
+
+    def _check_models(self) -> None:
+        missing = []
+        for s in self._servos.values():
+            number = self._ping(s, self.retries)
+            if number is None:
+                missing.append(f"{s.name} (id {s.id})")
+            elif number != s.model.model_number:
+                found = next((m.name for m in FEETECH_MODELS.values() if m.model_number == number), "unknown")
+                raise BusError(
+                    f"{self.port_name}: joint {s.name!r} id {s.id} is model number {number} ({found}), "
+                    f"the description says {s.model.name} ({s.model.model_number})",
+                    joint=s.name,
+                    servo_id=s.id,
+                )
+        if missing:
+            raise BusTimeout(
+                f"{self.port_name} @ {self.baud}: no answer from {', '.join(missing)}; check power, wiring, "
+                f"ids and baud (try `speechact bus scan --bus feetech:{self.port_name}@{self.baud}`)"
+            )
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._drop_port()
+
+    # ----------------------------------------------------------------- low level
+    def _txrx(self, s: _Servo, what: str, fn, *args, tries: int | None = None):
+        """One SDK transaction with bounded retries; typed errors on failure. A status packet with
+        error bits still carries the answer: the bits are reported (``_note_error``)."""
+        last = None
+        for attempt in range(tries or self.retries):
+            if attempt:
+                self.stats["retries"] += 1
+            out = fn(self._port, s.id, *args)
+            result, error = (out[1], out[2]) if len(out) == 3 else out
+            if result == COMM_SUCCESS:
+                if error:
+                    self._note_error(s, error)
+                return out[0] if len(out) == 3 else None
+            last = result
+        if last == COMM_RX_CORRUPT:
+            raise CorruptReply(
+                f"joint {s.name!r} id {s.id}: {what}: corrupt reply", joint=s.name, servo_id=s.id
+            )
+        raise BusTimeout(f"joint {s.name!r} id {s.id}: {what}: no reply", joint=s.name, servo_id=s.id)
+
+    def _read(self, s: _Servo, name: str, *, tries: int | None = None) -> int:
+        size = self.series.by_name[name].size
+        fn = self._ph.read1ByteTxRx if size == 1 else self._ph.read2ByteTxRx
+        raw = self._txrx(s, f"read {name}", fn, self._addr[name], tries=tries)
+        return decode_sign_magnitude(raw, self._sign.get(name))
+
+    def _write(self, s: _Servo, name: str, value: int) -> None:
+        size = self.series.by_name[name].size
+        raw = encode_sign_magnitude(value, self._sign.get(name))
+        fn = self._ph.write1ByteTxRx if size == 1 else self._ph.write2ByteTxRx
+        self._txrx(s, f"write {name}", fn, self._addr[name], raw & (0xFF if size == 1 else 0xFFFF))
+
+    def _ping(self, s: _Servo, tries: int) -> int | None:
+        for _ in range(tries):
+            number, result, _err = self._ph.ping(self._port, s.id)
+            if result == COMM_SUCCESS:
+                return int(number)
+            if result == COMM_RX_CORRUPT:
+                self.log.fault(
+                    CorruptReply(
+                        f"joint {s.name!r} id {s.id}: corrupt ping reply", joint=s.name, servo_id=s.id
+                    )
+                )
+        return None
+
+    def _note_error(self, s: _Servo, error: int) -> None:
+        """A status packet carried error bits: read the Status register and report it once."""
+        if s.state == "error":
+            return
+        s.state = "error"  # first: the read below carries the same bits
+        s.next_probe_s = self._clock() + self.probe_interval_s
+        try:
+            bits = self._read(s, "status", tries=1)
+        except BusError:
+            bits = 0
+        s.status_bits = bits or error
+        names = status_names(s.status_bits)
+        self.log.fault(
+            ServoError(
+                f"joint {s.name!r} id {s.id}: status {names} ({s.status_bits:#04x}); torque may be unloaded",
+                bits=s.status_bits,
+                names=names,
+                joint=s.name,
+                servo_id=s.id,
+            )
+        )
+
+    def _configure(self, s: _Servo, *, eeprom: bool) -> None:
+        """Torque off, then the registers this driver relies on (EEPROM only when different)."""
+        self._write(s, "torque_enable", 0)
+        s.status_bits = self._read(s, "status")
+        if eeprom:
+            self._configure_eeprom(s)
+        if self.series.has_acceleration:
+            j = s.joint
+            rpt = s.model.rad_per_tick
+            self._write(
+                s, "acceleration", rad_s2_to_acceleration(j.max_acceleration_rad_s2 * PROFILE_MARGIN, rpt)
+            )
+            self._write(s, "goal_speed", rad_s_to_goal_speed(j.max_velocity_rad_s * PROFILE_MARGIN, rpt))
+            self._write(s, "goal_time", 0)
+
+    def _eeprom_wanted(self, s: _Servo) -> dict[str, int]:
+        want = {"return_delay_time": 0, "min_angle_limit": s.min_tick, "max_angle_limit": s.max_tick}
+        if "operating_mode" in self._addr:
+            want["operating_mode"] = POSITION_MODE
+        if s.joint.homing_offset_ticks is not None:
+            want["homing_offset"] = s.joint.homing_offset_ticks
+        return want
+
+    def _configure_eeprom(self, s: _Servo) -> None:
+        """Write the EEPROM values that differ, with the Lock register opened around them, and
+        check them by reading back (a servo that kept its lock would silently keep the old ones)."""
+        want = self._eeprom_wanted(s)
+        diff = {n: v for n, v in want.items() if self._read(s, n) != v}
+        if not diff:
+            return
+        self._write(s, "lock", 0)
+        try:
+            for name, value in diff.items():
+                self._write(s, name, value)
+                self.stats["eeprom_writes"] += 1
+        finally:
+            self._write(s, "lock", 1)
+        kept = {n: self._read(s, n) for n in diff}
+        bad = {n: (kept[n], v) for n, v in diff.items() if kept[n] != v}
+        if bad:
+            name, (got, value) = next(iter(bad.items()))
+            raise BusError(
+                f"joint {s.name!r} id {s.id}: EEPROM {name} reads {got} after writing {value} "
+                "(the lock was not released?)",
+                joint=s.name,
+                servo_id=s.id,
+            )
+
+    def _enable(self, s: _Servo) -> float:
+        """Goal = present position, then torque on; returns the present position (rad)."""
+        ticks = self._read(s, "present_position")
+        goal = min(max(ticks, s.min_tick), s.max_tick)
+        self._write(s, "goal_position", goal)
+        s.last_goal_ticks = goal
+        self._write(s, "torque_enable", 1)
+        return s.model.ticks_to_rad(ticks)
+
+    # ----------------------------------------------------------------- contract
+    def read_positions(self) -> dict[str, float]:
+        with self._lock:
+            if not self._connected:
+                return {}
+            try:
+                return self._read_positions()
+            except IO_ERRORS as e:
+                self._lost(e)
+                return {}
+
+    def _decode_position(self, s: _Servo, data) -> float:
+        raw = SCS_MAKEWORD(data[0], data[1])  # in the SDK's current byte order
+        return s.model.ticks_to_rad(decode_sign_magnitude(raw, self._sign.get("present_position")))
+
+    def _read_positions(self) -> dict[str, float]:
+        usable = [s for s in self._servos.values() if s.state in ("ok", "error")]
+        if not usable:
+            return {}
+        ids = tuple(s.id for s in usable)
+        addr = self._addr["present_position"]
+        if ids != self._sync_ids or self._gsr is None:
+            self._gsr = GroupSyncRead(self._port, self._ph, addr, 2)
+            for i in ids:
+                self._gsr.addParam(i)
+            self._sync_ids = ids
+        out: dict[str, float] = {}
+        self.stats["sync_reads"] += 1
+        rest: list[_Servo] = usable
+        if self._gsr.txPacket() == COMM_SUCCESS:
+            rest = []
+            t_prev = self._clock()
+            for k, s in enumerate(usable):
+                data, result, error = self._ph.readRx(self._port, s.id, 2)
+                t_now = self._clock()
+                if result == COMM_SUCCESS and t_now - t_prev > self.late_s:
+                    self.log.note(
+                        "late",
+                        s.name,
+                        f"joint {s.name!r} id {s.id}: status {1e3 * (t_now - t_prev):.0f} ms late",
+                    )
+                t_prev = t_now
+                if result != COMM_SUCCESS or len(data) < 2:
+                    if result == COMM_RX_CORRUPT:
+                        self.log.fault(
+                            CorruptReply(
+                                f"joint {s.name!r} id {s.id}: corrupt status in sync read",
+                                joint=s.name,
+                                servo_id=s.id,
+                            )
+                        )
+                    rest = usable[k:]  # later replies may have been consumed while waiting: ask each
+                    break
+                out[s.name] = self._decode_position(s, data)
+                if error:
+                    self._note_error(s, error)
+        for s in rest:
+            self.stats["fallback_reads"] += 1
+            try:
+                out[s.name] = s.model.ticks_to_rad(self._read(s, "present_position"))
+            except (BusTimeout, CorruptReply) as e:
+                s.state = "silent"
+                s.next_probe_s = self._clock() + self.probe_interval_s
+                self.log.fault(e)
+            except BusError as e:
+                self.log.fault(e)
+        return out
+
+    def write_positions(self, positions: dict[str, float]) -> None:
+        with self._lock:
+            if not self._connected:
+                return
+            gsw = GroupSyncWrite(self._port, self._ph, self._addr["goal_position"], 2)
+            sign = self._sign.get("goal_position")
+            for name, rad in positions.items():
+                s = self._servos[name]
+                if s.state == "error":
+                    continue  # torque is unloaded there: a goal now would be a jump when it comes back
+                ticks = min(max(s.model.rad_to_ticks(rad), s.min_tick), s.max_tick)
+                s.last_goal_ticks = ticks
+                raw = encode_sign_magnitude(ticks, sign)
+                gsw.addParam(s.id, [SCS_LOBYTE(raw), SCS_HIBYTE(raw)])
+            try:
+                gsw.txPacket()
+                self.stats["sync_writes"] += 1
+            except IO_ERRORS as e:
+                self._lost(e)
+
+    def set_torque(self, enabled: bool) -> None:
+        with self._lock:
+            self._torque_wanted = bool(enabled)
+            if not enabled:
+                self.torque_off_unconfirmed = self._torque_off_everywhere()
+                return
+            if not self._connected:
+                return
+            for s in self._servos.values():
+                if s.state != "ok":
+                    continue
+                try:
+                    self._enable(s)
+                except IO_ERRORS as e:
+                    self._lost(e)
+                    return
+                except BusError as e:
+                    self.log.fault(e)
+
+    def _torque_off_everywhere(self) -> tuple[str, ...]:
+        """Torque Enable = 0 to every servo whatever its state; returns who never confirmed.
+
+        Each round is a broadcast write (no status packet: it reaches every servo that still
+        listens, even one whose replies are lost) and then a write to each unconfirmed servo by
+        id, whose status packet is the confirmation (its error bits do not matter here).
+        """
+        servos = list(self._servos.values())
+        if not self._connected and not self._closed:
+            try:  # the port may be back (a replugged adapter): one try, no waiting
+                self._connect()
+            except BusDisconnected:
+                pass
+        self.torque_off_sent = False
+        if not self._connected:
+            return tuple(s.name for s in servos)
+        addr = self._addr["torque_enable"]
+
+        def broadcast() -> None:
+            self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, addr, 0)
+            self.torque_off_sent = True
+
+        def confirm(s: _Servo) -> bool:
+            result, _error = self._ph.write1ByteTxRx(self._port, s.id, addr, 0)
+            return result == COMM_SUCCESS
+
+        left = servos
+        try:
+            left = torque_off_rounds(servos, broadcast, confirm)
+        except IO_ERRORS as e:
+            self._lost(e)
+        return tuple(s.name for s in left)
+
+    def poll(self, now_s: float) -> list[str]:
+        """Reconnect, probe silent servos, re-enable servos whose status cleared (never blocks long).
+
+        Returns the joints that came back *not* where the last command left them: the controller
+        restarts their commands from their present positions.
+        """
+        with self._lock:
+            if not self._connected:
+                return self._try_reconnect(now_s)
+            if now_s < self._next_probe_any_s:
+                return []
+            due = [s for s in self._servos.values() if s.state != "ok" and now_s >= s.next_probe_s]
+            if not due:
+                return []
+            s = min(due, key=lambda s: s.next_probe_s)  # the longest waiting; the others later
+            self._next_probe_any_s = now_s + PROBE_SPACING_S
+            try:
+                return [s.name] if self._probe(s, now_s) else []
+            except IO_ERRORS as e:
+                self._lost(e)
+                return []
+
+    def _probe(self, s: _Servo, now_s: float) -> bool:
+        s.next_probe_s = now_s + self.probe_interval_s
+        was = s.state
+        if was == "silent" and self._ping(s, 1) is None:
+            return False
+        try:
+            bits = self._read(s, "status", tries=1)
+            if bits:
+                s.status_bits = bits
+                if was != "error":
+                    self._note_error(s, bits)
+                return False
+            s.state = "ok"  # before the writes below: their replies must not re-flag it
+            if was == "silent" and self._still_tracking(s):
+                resync = False  # it heard every goal while we could not hear it: carry on
+            else:
+                self._configure(s, eeprom=False)
+                if self._torque_wanted:
+                    self._enable(s)
+                resync = True
+        except BusError:
+            s.state = was
+            return False
+        s.status_bits = 0
+        self.log.recovered("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
+        return resync
+
+    def _still_tracking(self, s: _Servo) -> bool:
+        """Torque on and its goal is the last one sent (Feetech servos have no watchdog to trip)."""
+        if not self._torque_wanted or s.last_goal_ticks is None:
+            return False
+        if self._read(s, "torque_enable", tries=1) != 1:
+            return False
+        return abs(self._read(s, "goal_position", tries=1) - s.last_goal_ticks) <= 2
+
+    def _try_reconnect(self, now_s: float) -> list[str]:
+        if not self._reconnect.due(now_s, f"{self.port_name}: port gone"):
+            return []
+        self.log.info(
+            "reconnect_attempt",
+            None,
+            f"{self.port_name}: reconnecting (attempt {self._reconnect.attempts}, port gone "
+            f"{self._reconnect.gone_s(now_s):.1f} s of {self._reconnect.timeout_s:.1f} s allowed)",
+        )
+        try:
+            self._connect()
+        except BusDisconnected:
+            return []
+        back = []
+        try:
+            for s in self._servos.values():
+                if self._ping(s, 1) is None:
+                    s.state = "silent"
+                    s.next_probe_s = now_s + self.probe_interval_s
+                    continue
+                try:
+                    self._configure(s, eeprom=False)
+                    if s.status_bits:
+                        s.state = "error"
+                        continue
+                    s.state = "ok"
+                    if self._torque_wanted:
+                        self._enable(s)
+                    back.append(s.name)
+                except BusError as e:
+                    self.log.fault(e)
+        except IO_ERRORS as e:
+            self._lost(e)
+            return []
+        if not back:
+            self._drop_port()
+            return []
+        self._reconnect.back()
+        self.log.recovered("reconnect", None, f"{self.port_name}: reconnected; {len(back)} servos back")
+        return back
+
+    def link_state(self, now_s: float) -> str | None:
+        if self._connected or self._closed:
+            return None
+        r = self._reconnect
+        return f"port lost {r.gone_s(now_s):.1f}s, reconnecting (try {r.attempts})"
+
+    def health(self) -> dict[str, str]:
+        with self._lock:
+            if not self._connected:
+                return {n: "closed" if self._closed else "disconnected" for n in self._servos}
+            return {
+                s.name: "error:" + ",".join(status_names(s.status_bits) or ["status"])
+                if s.state == "error"
+                else s.state
+                for s in self._servos.values()
+            }
+
+    def register(self, joint: str, name: str) -> int:
+        """Read one control-table register of one joint's servo (diagnostics, tests)."""
+        with self._lock:
+            return self._read(self._servos[joint], name)
+
+
+def scan(
+    port: str,
+    baud: int = 1_000_000,
+    *,
+    ids: Sequence[int] = range(0, 253),
+    series: str = "sts",
+    latency_timer_ms: float = 16.0,
+) -> list[ScanResult]:
+    """Ping each id on a Feetech port; return each servo's id, model, firmware, position and status.
+
+    scservo_sdk has no broadcast ping, so every id costs one status timeout when nothing answers
+    (~35 ms with the FTDI default latency timer, ~4 ms at 1 ms): narrow ``ids`` to scan faster.
+    Nothing moves: torque is not touched.
+    """
+    table = SERIES[series]
+    ph = PacketHandler(table.protocol_end)
+    p = open_port(FeetechPort(port, latency_timer_ms), baud)
+    regs = table.by_name
+    out = []
+    try:
+        for sid in ids:
+            number, result, _ = ph.ping(p, sid)
+            if result != COMM_SUCCESS:
+                continue
+            model = next((m for m in FEETECH_MODELS.values() if m.model_number == number), None)
+            major, r1, _ = ph.read1ByteTxRx(p, sid, regs["firmware_major"].address)
+            minor, r2, _ = ph.read1ByteTxRx(p, sid, regs["firmware_minor"].address)
+            ticks, r3, _ = ph.read2ByteTxRx(p, sid, regs["present_position"].address)
+            bits, r4, _ = ph.read1ByteTxRx(p, sid, regs["status"].address)
+            pos = None
+            if r3 == COMM_SUCCESS:
+                ticks = decode_sign_magnitude(ticks, table.sign_bits.get("present_position"))
+                pos = (model or FeetechModel("generic", number, series)).ticks_to_rad(ticks)
+            out.append(
+                ScanResult(
+                    sid,
+                    int(number),
+                    model.name if model else None,
+                    f"{major}.{minor}" if r1 == r2 == COMM_SUCCESS else "?",
+                    pos,
+                    status_names(bits) if r4 == COMM_SUCCESS else [],
+                )
+            )
+        return out
+    finally:
+        close_port(p)

@@ -1,0 +1,239 @@
+"""What the simulated serial servo chains (Dynamixel, Feetech) share: a pseudo-terminal behind a
+stable symlink, the serving thread, the fault switches and the port vanishing and coming back.
+
+A subclass holds ``servos`` ({id: servo with ``faults``, ``update(now_s, dt_s)``, ``get(name)``,
+``torque_on``}) and implements the protocol: ``_take_packet(buf)`` (one framed instruction packet
+out of the receive buffer, or None) and ``_handle(pkt, now_s)`` (the replies, each with its
+delay). The pty is reached through ``path``, a symlink replaced atomically, so that reconnecting
+works like a udev ``/dev/serial/by-id`` name.
+"""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import tempfile
+import threading
+import time
+import tty
+from pathlib import Path
+
+from speechact.sim.faults import FaultSchedule
+
+SERVO_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late")
+
+
+class PtyChain:
+    """Servos behind one pseudo-terminal, served by a background thread (see the module docstring).
+
+    Use as a context manager, or ``start()`` and ``close()``.
+    """
+
+    link_prefix = "speechact-chain-"
+    link_name = "ttySIM0"
+    thread_name = "sim-chain"
+
+    def __init__(
+        self,
+        *,
+        schedule: FaultSchedule | None = None,
+        link_dir: str | Path | None = None,
+        clock=time.monotonic,
+    ) -> None:
+        self.servos: dict = getattr(self, "servos", {})
+        self.schedule = schedule or FaultSchedule()
+        self._clock = clock
+        self._own_dir = link_dir is None
+        self._dir = Path(link_dir) if link_dir else Path(tempfile.mkdtemp(prefix=self.link_prefix))
+        self.path = str(self._dir / self.link_name)
+        self._lock = threading.RLock()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = clock()
+        self._vanished = False
+        self._port_wanted: bool | None = None
+        self._port_applied = threading.Event()
+        self.counts: dict[str, int] = {}
+        self.goal_log: list[tuple[float, int, int]] | None = None  # (t, id, ticks) when recording
+
+    # ----- lifecycle
+    def start(self):
+        self._open_pty()
+        self._t0 = self._clock()
+        for s in self.servos.values():
+            s.last_packet_s = self._t0
+        self._thread = threading.Thread(target=self._run, name=self.thread_name, daemon=False)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self._close_pty()
+        try:
+            Path(self.path).unlink(missing_ok=True)
+            if self._own_dir:
+                self._dir.rmdir()
+        except OSError:
+            pass
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _open_pty(self) -> None:
+        master, slave = pty.openpty()
+        tty.setraw(slave)
+        self._master, self._slave = master, slave
+        link = Path(self.path)
+        tmp = link.with_name(link.name + ".new")
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(os.ttyname(slave))
+        os.replace(tmp, link)
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+
+    # ----- faults
+    def set_fault(self, kind: str, servo_id: int, active: bool = True, value: float = 0.0) -> None:
+        """Turn a servo fault on or off (``late``: ``value`` ms of reply delay)."""
+        if kind not in SERVO_FAULTS:
+            raise ValueError(f"unknown servo fault {kind!r}; known: {SERVO_FAULTS}")
+        with self._lock:
+            s = self.servos[servo_id]
+            if active:
+                s.faults[kind] = value
+            else:
+                s.faults.pop(kind, None)
+
+    def vanish(self, wait: bool = True) -> None:
+        """The port disappears (USB unplugged): the pty closes and its path goes away."""
+        self._request_port(False, wait)
+
+    def restore(self, wait: bool = True) -> None:
+        """The port comes back (a new pty behind the same path)."""
+        self._request_port(True, wait)
+
+    def _request_port(self, present: bool, wait: bool) -> None:
+        # Only the serving thread opens and closes the pty, so it never reads a descriptor
+        # number that was closed and reused by someone else in between.
+        self._port_applied.clear()
+        self._port_wanted = present
+        if wait and self._thread is not None:
+            self._port_applied.wait(timeout=2.0)
+
+    def _apply_port(self) -> None:
+        wanted = self._port_wanted
+        if wanted is None:
+            return
+        self._port_wanted = None
+        if not wanted and not self._vanished:
+            self._vanished = True
+            self._close_pty()
+            Path(self.path).unlink(missing_ok=True)
+            self._count("vanish")
+        elif wanted and self._vanished:
+            self._open_pty()
+            self._vanished = False
+            self._count("restore")
+        self._port_applied.set()
+
+    @property
+    def vanished(self) -> bool:
+        return self._vanished
+
+    def _apply_schedule(self, t: float) -> None:
+        for kind, target, value, active in self.schedule.changes(t):
+            if kind == "vanish":
+                self._port_wanted = not active
+            elif target is None:
+                for sid in self.servos:
+                    self.set_fault(kind, sid, active, value)
+            elif target in self.servos:
+                self.set_fault(kind, target, active, value)
+
+    # ----- serving
+    def _count(self, key: str) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _take_packet(self, buf: bytearray) -> bytes | None:
+        raise NotImplementedError
+
+    def _handle(self, pkt: bytes, now: float) -> list[tuple[float, bytes]]:
+        raise NotImplementedError
+
+    def _run(self) -> None:
+        buf = bytearray()
+        last = self._clock()
+        while not self._stop.is_set():
+            now = self._clock()
+            with self._lock:
+                self._apply_schedule(now - self._t0)
+                self._apply_port()
+                for s in self.servos.values():
+                    s.update(now, now - last)
+                master = self._master
+            last = now
+            if master is None:
+                buf.clear()
+                self._stop.wait(0.005)
+                continue
+            try:
+                ready, _, _ = select.select([master], [], [], 0.002)
+                if not ready:
+                    continue
+                chunk = os.read(master, 4096)
+            except OSError:
+                self._stop.wait(0.005)
+                continue
+            buf.extend(chunk)
+            while True:
+                pkt = self._take_packet(buf)
+                if pkt is None:
+                    break
+                with self._lock:
+                    replies = self._handle(pkt, self._clock())
+                for delay_s, data in replies:
+                    if delay_s > 0:
+                        time.sleep(delay_s)
+                    self._send(data)
+
+    def _send(self, data: bytes) -> None:
+        fd = self._master
+        if fd is None or not data:
+            return
+        try:
+            os.write(fd, data)
+        except OSError:
+            pass
+
+    def _answering(self, sid: int):
+        s = self.servos.get(sid)
+        if s is None or "silent" in s.faults:
+            return None
+        return s
+
+    # ----- inspection (tests, preview, mock-bus status)
+    def torque(self) -> dict[int, bool]:
+        with self._lock:
+            return {sid: s.torque_on for sid, s in self.servos.items()}
+
+    def register(self, servo_id: int, name: str) -> int:
+        with self._lock:
+            return self.servos[servo_id].get(name)
+
+    def elapsed_s(self) -> float:
+        return self._clock() - self._t0
