@@ -268,14 +268,24 @@ def test_the_detector_tells_the_noise_clip_apart():
     frames = int(clip.shape[0] * 30 // 16000)
     m = evaluate.speech_mask(clip, frames)
     t = (np.arange(frames) + 0.5) / 30
-    in_speech = np.zeros(frames, bool)
+    words = [ln.split("\t")[:2] for ln in TAKE1.with_suffix(".words.tsv").read_text().splitlines()[1:]]
+    said = spoken = 0
+    at_s = 0.0  # where the current speech piece starts in the original speech
     for p in parts:
         inside = (t >= p["start_s"] + 0.2) & (t < p["end_s"] - 0.2)
-        if p["kind"] == "speech":
-            in_speech |= inside  # the speech has its own pauses (0.66 s at 4.75 s): judged as a whole
-        else:
+        if p["kind"] != "speech":
             assert m[inside].mean() < 0.02, p
-    assert m[in_speech].mean() > 0.85
+            continue
+        orig = t - p["start_s"] + at_s  # the frames' times in the original speech
+        in_word = np.zeros(frames, bool)
+        for a, b in words:  # well inside a word: 0.1 s from its edges
+            in_word |= (orig > float(a) + 0.1) & (orig < float(b) - 0.1)
+        in_word &= inside
+        said += int(m[in_word].sum())
+        spoken += int(in_word.sum())
+        at_s += p["end_s"] - p["start_s"]
+    # 95 of 103 here: Silero takes ~0.25 s to come up after 4 s of noise, and "tired" trails off
+    assert spoken > 100 and said / spoken > 0.9
 
 
 def test_dataset_mode_has_the_motion_measures(flat_data):
