@@ -165,7 +165,8 @@ class SimFeetechServo:
         else:
             self.velocity_ticks_s = 0.0
         self.set("present_position", int(round(self.position_ticks)))
-        self.set("present_speed", int(round(self.velocity_ticks_s)))
+        speed = int(round(self.velocity_ticks_s))  # SCS: magnitude only (no sign bit in the table)
+        self.set("present_speed", speed if "present_speed" in self.series.sign_bits else abs(speed))
         self.set("moving", 1 if abs(self.velocity_ticks_s) > 1.0 else 0)
 
     def _move(self, dt: float) -> None:

@@ -75,7 +75,19 @@ POSITION_MODE = 0
 
 
 class FeetechPort(LatencyTimer, PortHandler):
-    """scservo_sdk's ``PortHandler`` with the adapter's latency timer as a parameter."""
+    """scservo_sdk's ``PortHandler`` with the adapter's latency timer as a parameter, and stale
+    input dropped before each instruction packet.
+
+    The SDK matches a status packet to its request by id only: a reply that came after its
+    timeout would be taken as the answer to the next request to that servo (and a shorter one
+    makes the SDK index past its data). On a half-duplex bus nothing that arrived before a new
+    instruction can answer it, so ``clearPort`` (which the SDK calls before every send) empties
+    the input buffer as well as flushing the output.
+    """
+
+    def clearPort(self):  # noqa: N802 - SDK method name
+        self.ser.reset_input_buffer()
+        self.ser.flush()
 
 
 @dataclass
@@ -267,7 +279,11 @@ class FeetechBus(Bus):
         for attempt in range(tries or self.retries):
             if attempt:
                 self.stats["retries"] += 1
-            out = fn(self._port, s.id, *args)
+            try:
+                out = fn(self._port, s.id, *args)
+            except IndexError:  # the SDK indexes a status packet shorter than asked for
+                last = COMM_RX_CORRUPT
+                continue
             result, error = (out[1], out[2]) if len(out) == 3 else out
             if result == COMM_SUCCESS:
                 if error:
@@ -294,7 +310,10 @@ class FeetechBus(Bus):
 
     def _ping(self, s: _Servo, tries: int) -> int | None:
         for _ in range(tries):
-            number, result, _err = self._ph.ping(self._port, s.id)
+            try:
+                number, result, _err = self._ph.ping(self._port, s.id)
+            except IndexError:  # a model-number reply shorter than two bytes
+                number, result = 0, COMM_RX_CORRUPT
             if result == COMM_SUCCESS:
                 return int(number)
             if result == COMM_RX_CORRUPT:
@@ -364,8 +383,9 @@ class FeetechBus(Bus):
                 self.stats["eeprom_writes"] += 1
         finally:
             self._write(s, "lock", 1)
-        kept = {n: self._read(s, n) for n in diff}
-        bad = {n: (kept[n], v) for n, v in diff.items() if kept[n] != v}
+        # read twice before calling it refused: a late reply to an earlier read can stand in once
+        bad = {n: v for n, v in diff.items() if self._read(s, n) != v}
+        bad = {n: (got, v) for n, v in bad.items() if (got := self._read(s, n)) != v}
         if bad:
             name, (got, value) = next(iter(bad.items()))
             raise BusError(

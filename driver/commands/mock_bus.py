@@ -15,6 +15,8 @@ Serve the robot's buses from protocol-level simulators, so that your own setup (
 
 - a Dynamixel bus becomes a chain of simulated X-series servos answering Protocol 2.0 on a
   pseudo-terminal: open the printed path like a U2D2 (dynamixel-sdk, Dynamixel Wizard...);
+- a Feetech bus becomes a chain of simulated STS/SCS servos on a pseudo-terminal: open the
+  printed path like the arm's USB adapter (scservo_sdk, LeRobot...);
 - a CAN bus becomes simulated MIT-mode motors on python-can's udp_multicast interface, for
   other processes on this machine: use --bus can:udp_multicast:GROUP. The default GROUP is an
   interface-local IPv6 group (ff01::/16), which the kernel never sends on or accepts from a
@@ -32,8 +34,8 @@ retargeting and the safety filter and draws the commands the robot would get.
 FAULTS_HELP = """\
 fault SPEC (comma-separated KIND[:ID][=VALUE][@START[-END]], seconds since the mock started):
   silent:3@2-4      servo 3 stops answering from 2 s to 4 s
-  overload:12@5     hardware error (Dynamixel bit 5 / Damiao 0xE) from 5 s on
-  overheat:12@5-6   overheating (Dynamixel bit 2 / Damiao 0xB)
+  overload:12@5     hardware error (Dynamixel bit 5 / Feetech status bit 5 / Damiao 0xE) from 5 s on
+  overheat:12@5-6   overheating (Dynamixel bit 2 / Feetech status bit 2 / Damiao 0xB)
   crc:14@3-3.5      corrupted replies
   late:13=25@1-2    replies 25 ms late
   vanish@8-9        the port vanishes and comes back (CAN: the bus goes quiet)
@@ -42,6 +44,7 @@ examples:
   speechact mock-bus --robot config/robots/dxl_upper_body.yaml
   speechact mock-bus --robot config/robots/dxl_upper_body.yaml --faults silent:3@5-8,vanish@12-13
   speechact mock-bus --robot config/robots/can_mit_arms.yaml --can-channel ff01::5350:4143:55
+  speechact mock-bus --robot config/robots/so101_follower.yaml --faults overload:3@4-6
   speechact mock-bus --robot config/robots/dxl_upper_body.yaml --motion take.npz --preview take.png
 """
 
@@ -119,22 +122,25 @@ def _serve(robot, args) -> int:
     import can
 
     from speechact.driver.stream import SIGNAL_EXIT, Terminated, sigterm_raises
-    from speechact.sim.dxl_chain import chain_for_robot
+    from speechact.sim import dxl_chain, feetech_chain
     from speechact.sim.faults import FaultSchedule
     from speechact.sim.mit_motors import is_interface_local, motors_for_robot
+
+    serial_chain = {"dynamixel": dxl_chain.chain_for_robot, "feetech": feetech_chain.chain_for_robot}
 
     mocks = []
     try:
         for b in robot.buses:
             sched = FaultSchedule.parse(args.faults)
-            if b.kind == "dynamixel":
-                chain = chain_for_robot(robot, b.name, schedule=sched).start()
+            if b.kind in serial_chain:
+                chain = serial_chain[b.kind](robot, b.name, schedule=sched).start()
                 mocks.append(chain)
+                ids = f" --ids 0-{max(chain.servos)}" if b.kind == "feetech" else ""
                 print(
-                    f"dynamixel bus {b.name!r}: {len(chain.servos)} servos on {chain.path}\n"
-                    f"  try: speechact bus scan --bus dynamixel:{chain.path}@{b.baud}\n"
+                    f"{b.kind} bus {b.name!r}: {len(chain.servos)} servos on {chain.path}\n"
+                    f"  try: speechact bus scan --bus {b.kind}:{chain.path}@{b.baud}{ids}\n"
                     f"       speechact stream --motion REC.npz --robot {args.robot} "
-                    f"--bus dynamixel:{chain.path}",
+                    f"--bus {b.kind}:{chain.path}",
                     flush=True,
                 )
             else:

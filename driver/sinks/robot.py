@@ -73,6 +73,12 @@ def add_arguments(p) -> None:
         help=f"{SPEC_HELP}: overrides the port in the YAML; 'mock' simulates the servos in-process",
     )
     g.add_argument(
+        "--calibration",
+        metavar="FILE.json",
+        help="a LeRobot calibration JSON for the robot's Feetech joints (homing offsets, ranges); "
+        "same as 'calibration:' in the YAML",
+    )
+    g.add_argument(
         "--bus-faults",
         metavar="SPEC",
         help="with --bus mock: inject faults, e.g. 'silent:3@2-4,overload:12@5-6,vanish@8-9' "
@@ -92,12 +98,17 @@ def from_args(args) -> list:
     robot_path = getattr(args, "robot", None)
     bus = getattr(args, "bus", None)
     faults = getattr(args, "bus_faults", None)
+    calibration = getattr(args, "calibration", None)
     if not robot_path:
-        if bus or faults:
-            raise InputError("--bus/--bus-faults need --robot ROBOT.yaml")
+        if bus or faults or calibration:
+            raise InputError("--bus/--bus-faults/--calibration need --robot ROBOT.yaml")
         return []
     sink, _cleanup = make_robot_sink(
-        robot_path, bus_spec=bus, faults=faults, guard=not getattr(args, "no_guard", False)
+        robot_path,
+        bus_spec=bus,
+        faults=faults,
+        guard=not getattr(args, "no_guard", False),
+        calibration=calibration,
     )
     return [sink]
 
@@ -113,15 +124,21 @@ def make_robot_sink(
     betas: np.ndarray | None = None,
     bus_options: dict | None = None,
     guard: bool = True,
+    calibration: str | Path | None = None,
 ):
     """A ``RobotSink`` for a description file and a ``--bus`` value; returns ``(sink, cleanup)``.
 
     Nothing is started until ``sink.open()``. ``bus_spec`` None uses the YAML's ports.
     ``faults`` (mock only) and ``initial_rad`` ({joint: rad}, mock only: where the simulated
     servos start) configure the mocks. ``bus_options`` go to every bus constructor (e.g.
-    ``reconnect_timeout_s``). ``cleanup()`` closes the sink (idempotent).
+    ``reconnect_timeout_s``). ``calibration``: a LeRobot calibration JSON for the Feetech joints
+    (``retarget_robot.calibration``). ``cleanup()`` closes the sink (idempotent).
     """
     robot = load_robot(robot_yaml_path)
+    if calibration:
+        from speechact.retarget_robot.calibration import apply_lerobot_calibration
+
+        robot = apply_lerobot_calibration(robot, calibration)
     spec = parse_bus_spec(bus_spec) if bus_spec else None
     if faults and (spec is None or spec.kind != "mock"):
         raise InputError("--bus-faults only applies to --bus mock")

@@ -1,6 +1,7 @@
-"""One contract for every bus: the real DynamixelBus on the pty mock, the real CanMitBus on the
-virtual-CAN mock, and (marker ``hardware``, skipped by default) real ports named in
-SPEECHACT_DXL_PORT=PORT[@BAUD] (+ SPEECHACT_DXL_ROBOT=robot.yaml) or SPEECHACT_CAN=INTERFACE:CHANNEL
+"""One contract for every bus: the real DynamixelBus and FeetechBus on their pty mocks, the real
+CanMitBus on the virtual-CAN mock, and (marker ``hardware``, skipped by default) real ports named in
+SPEECHACT_DXL_PORT=PORT[@BAUD] (+ SPEECHACT_DXL_ROBOT=robot.yaml), SPEECHACT_FEETECH_PORT=PORT[@BAUD]
+(+ SPEECHACT_FEETECH_ROBOT=robot.yaml) or SPEECHACT_CAN=INTERFACE:CHANNEL
 (+ SPEECHACT_CAN_ROBOT=robot.yaml). On hardware the tests move each joint by 0.1 rad."""
 
 from __future__ import annotations
@@ -16,14 +17,18 @@ import pytest
 from speechact.driver.bus.base import BusTimeout
 from speechact.driver.bus.can_mit import CanMitBus
 from speechact.driver.bus.dynamixel import DynamixelBus
+from speechact.driver.bus.feetech import FeetechBus
 from speechact.retarget_robot.description import example_robot_path, load_robot
+from speechact.sim import feetech_chain
 from speechact.sim.dxl_chain import chain_for_robot
 from speechact.sim.mit_motors import motors_for_robot
 
 CASES = [
     "dynamixel-pty",
     "can-virtual",
+    "feetech-pty",
     pytest.param("dynamixel-hardware", marks=pytest.mark.hardware),
+    pytest.param("feetech-hardware", marks=pytest.mark.hardware),
     pytest.param("can-hardware", marks=pytest.mark.hardware),
 ]
 
@@ -45,6 +50,21 @@ def _make(case: str, *, extra_joint: bool = False):
         if extra_joint:
             joints.append(dataclasses.replace(joints[0], name="ghost", id=99))
         return DynamixelBus(robot.buses[0], joints, port=mock.path, latency_timer_ms=4.0), mock, robot
+    if case == "feetech-pty":
+        robot = load_robot(example_robot_path("so101_follower"))
+        mock = feetech_chain.chain_for_robot(robot, initial_rad=_start_offsets(robot)).start()
+        joints = list(robot.joints)
+        if extra_joint:
+            joints.append(dataclasses.replace(joints[0], name="ghost", id=99))
+        return FeetechBus(robot.buses[0], joints, port=mock.path, latency_timer_ms=8.0), mock, robot
+    if case == "feetech-hardware":
+        spec = os.environ.get("SPEECHACT_FEETECH_PORT")
+        if not spec:
+            pytest.skip("set SPEECHACT_FEETECH_PORT=PORT[@BAUD] to run against real Feetech servos")
+        port, _, baud = spec.partition("@")
+        robot = load_robot(os.environ.get("SPEECHACT_FEETECH_ROBOT", example_robot_path("so101_follower")))
+        bus = FeetechBus(robot.buses[0], robot.joints, port=port, baud=int(baud) if baud else None)
+        return bus, None, robot
     if case == "can-virtual":
         robot = load_robot(example_robot_path("can_mit_arms"))
         mock = motors_for_robot(robot, initial_rad=_start_offsets(robot)).start()
@@ -168,7 +188,7 @@ def test_torque_really_goes_off(case):
     assert not any(mock.torque().values())
 
 
-@pytest.mark.parametrize("which", ["dynamixel-pty", "can-virtual"])
+@pytest.mark.parametrize("which", ["dynamixel-pty", "can-virtual", "feetech-pty"])
 def test_a_missing_servo_fails_open_with_a_timeout(which):
     bus, mock, _ = _make(which, extra_joint=True)
     try:
