@@ -24,6 +24,9 @@ Rows (``"runner"``):
   one chunk at several stream lengths; ``rtf_at_length`` = cost per chunk / 133 ms.
 - ``sliding_60s``: the same with only the last 60 s re-run: constant, at the 60 s cost.
 
+``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
+fewer RetNet layers); each row names the translator (audio encoder, onset, layers x width x heads).
+
     python benchmarks/engine_bench.py [--models small paper] [--minutes 60] [--block-ms 20]
         [--threads 1] [--baseline-s 60] [--lengths-s 10 30 60 120 300]
 """
@@ -153,6 +156,7 @@ def bench_onnx(model_dir: Path, speech, args, name: str) -> dict:
     }
     window_ms = 1e3 * runner.meta.w_m / layout.MOTION_FPS
     lookahead_ms = 1e3 * lookahead_samples(runner.meta.features) / SAMPLE_RATE_HZ
+    model_lookahead_ms = 1e3 * runner.meta.lookahead_s  # translator.lookahead_windows
     return {
         "runner": "onnx",
         "threads": args.threads,
@@ -167,7 +171,8 @@ def bench_onnx(model_dir: Path, speech, args, name: str) -> dict:
             "window": window_ms,
             "mfcc_lookahead": lookahead_ms,
             "block": args.block_ms,
-            "first_frame_of_window_total": window_ms + lookahead_ms + args.block_ms,
+            "model_lookahead": model_lookahead_ms,
+            "first_frame_of_window_total": window_ms + lookahead_ms + model_lookahead_ms + args.block_ms,
         },
         # windows handed on more than one window period after their audio (as speechact stream)
         "deadline_misses": int(np.sum(push_all > runner.meta.window_s)),
@@ -260,14 +265,23 @@ def main() -> None:
     work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="engine-bench-"))
     machine = {"arch": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()}
     for name in args.models:
-        run_dir = work / f"run-{name}"
-        model_dir = work / f"model-{name}"
+        tag = Path(name).stem if name.endswith((".yaml", ".yml")) else name
+        run_dir = work / f"run-{tag}"
+        model_dir = work / f"model-{tag}"
         if not (model_dir / "model.json").is_file():
             write_random_checkpoints(run_dir, name, seed=0)
             export_model(run_dir, model_dir, verify=False, progress=False)
         meta = json.loads((model_dir / "model.json").read_text())
+        tc = meta["translator"]["config"]
+        ret = tc["retention"]
         sizes = {
-            "model": name,
+            "model": tag,
+            "translator": {
+                "audio_encoder": tc.get("audio_encoder", "linear"),
+                "onset": tc.get("onset", False),
+                "lookahead_windows": tc.get("lookahead_windows", 0),
+                "retention": f"{ret['layers']}x{ret['dim']}x{ret['heads']}",
+            },
             "model_bytes": sum(g["bytes"] for g in meta["graphs"].values()),
             "num_codes": meta["num_codes"],
             "num_points": meta["num_points"],

@@ -36,6 +36,7 @@ graph loads in onnxruntime, and a short synthetic clip through ``OnnxRunner`` ma
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import logging
 import math
@@ -155,6 +156,9 @@ def load_bundle(checkpoint_dir: str | Path) -> ModelBundle:
     features = MfccConfig.from_dict(bt["config"]["features"], source=f"{pt}: features")
     if tc.mfcc_dim != features.n_mfcc:
         raise InputError(f"{pt}: translator.mfcc_dim = {tc.mfcc_dim} but features.n_mfcc = {features.n_mfcc}")
+    # the runtime's feature stream: the MFCC, plus the onset channel when the translator takes it
+    # (the face uses the first n_mfcc values of each frame)
+    features = dataclasses.replace(features, onset=tc.onset)
     if face.cfg.encoder != "mfcc":
         raise InputError(
             f"{pf}: face.encoder is {face.cfg.encoder!r}, which runs offline only; the streaming export "
@@ -207,6 +211,9 @@ def metadata(bundle: ModelBundle, graphs: dict | None = None, weights_dtype: str
             "state_shape": list(ret.state_shape(1)),
             "rotary_base": float(ret.rotary_base),
             "head_dim": ret.head_dim,
+            "audio_encoder": tc.audio_encoder,
+            "encoder_cache_size": int(bundle.translator.encoder_cache_size),
+            "lookahead_windows": tc.lookahead_windows,
             "config": tc.to_dict(),
         },
         "decoder": {
@@ -302,8 +309,9 @@ def _export_graph(name: str, module: nn.Module, args: tuple, dynamic: dict | Non
                 module,
                 args,
                 str(path),
-                input_names=list(GRAPH_INPUTS[name]),
-                output_names=list(GRAPH_OUTPUTS[name]),
+                # the translator step names its own (with the conv encoder's cache)
+                input_names=list(getattr(module, "input_names", GRAPH_INPUTS[name])),
+                output_names=list(getattr(module, "output_names", GRAPH_OUTPUTS[name])),
                 opset_version=OPSET,
                 dynamo=True,
                 dynamic_shapes=dynamic,
@@ -498,8 +506,10 @@ def write_random_checkpoints(
                 nn.init.normal_(conv.weight, std=1.5 / math.sqrt(conv.in_channels * conv.kernel_size[0]))
         nn.init.normal_(gp.out.weight, std=0.2)
         nn.init.normal_(face.head2.weight, std=0.02)
-    mfcc = torch.from_numpy(mfcc_frames(_check_clip(), mc.features))
-    translator.set_mfcc_stats(mfcc.mean(0), mfcc.std(0).clamp(min=1e-3))
+    feats = mfcc_frames(_check_clip(), dataclasses.replace(mc.features, onset=mc.translator.onset))
+    feats_t = torch.from_numpy(feats)
+    translator.set_mfcc_stats(feats_t.mean(0), feats_t.std(0).clamp(min=1e-3))
+    mfcc = feats_t[:, : mc.features.n_mfcc]
     face.set_normalization(mfcc, torch.zeros(1, layout.JAW_DIM), torch.zeros(1, layout.EXPRESSION_DIM))
     common = {
         "speakers": [list(s) for s in speakers],

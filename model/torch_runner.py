@@ -42,6 +42,15 @@ class TorchRunner:
     def _np(self, t) -> np.ndarray:
         return t.detach().to("cpu", self._torch.float32).numpy()
 
+    def _state(self, state):
+        """A runtime state (array, or the conv encoder's pair of arrays) as tensors."""
+        if isinstance(state, tuple | list):
+            return tuple(self._t(s, self._torch.float32) for s in state)
+        return self._t(state, self._torch.float32)
+
+    def _state_np(self, state):
+        return tuple(self._np(s) for s in state) if isinstance(state, tuple) else self._np(state)
+
     def translator_step(self, mfcc_window, speaker, prev_code, state, cos, sin):
         torch = self._torch
         with torch.no_grad():
@@ -49,11 +58,17 @@ class TorchRunner:
                 self._t(mfcc_window, torch.float32)[None],
                 self._t([speaker], torch.long),
                 self._t([prev_code], torch.long),
-                self._t(state, torch.float32),
+                self._state(state),
                 self._t(cos, torch.float32),
                 self._t(sin, torch.float32),
             )
-        return self._np(logits)[0], self._np(state)
+        return self._np(logits)[0], self._state_np(state)
+
+    def translator_warmup(self, mfcc_window, state):
+        torch = self._torch
+        with torch.no_grad():
+            state = self.translator.warmup_step(self._t(mfcc_window, torch.float32)[None], self._state(state))
+        return self._state_np(state)
 
     def decode(self, codes, cache):
         torch = self._torch
@@ -72,7 +87,7 @@ class TorchRunner:
         torch = self._torch
         with torch.no_grad():
             jaw, expressions, cache = self.face_model.step(
-                self._t(mfcc, torch.float32)[None],
+                self._t(np.asarray(mfcc)[:, : self.meta.features.n_mfcc], torch.float32)[None],
                 self._t([speaker], torch.long),
                 self._t(cache, torch.float32),
             )

@@ -1,5 +1,8 @@
-# SpeechAct at the paper's sizes (Zhang et al., §4.1 and the released inference code):
-# codebook 2048 x 512, w_m = 4, RetNet 2 layers x 256 wide x 8 heads, 64 MFCC coefficients.
+# SpeechAct at the size the authors trained (Zhang et al., §4.1, and the released trainer,
+# trainer/smplx_body_retnet.py): codebook 2048 x 512, w_m = 4, a causal conv audio encoder on
+# 64 MFCC coefficients plus an onset channel, RetNet 16 layers x 256 wide x 16 heads (the
+# RetNet class's defaults, 2 layers x 8 heads, are not what the trainer builds). The FFN width
+# is not in the paper: 512 = 2 x dim with the doubled value width (RetNet's convention).
 # Needs a GPU to train in reasonable time; see config/train/paper.yaml.
 points:
   num_surface: 256          # + 52 keypoints = 308 hybrid points per frame
@@ -23,10 +26,17 @@ gp:
   blocks: 4
 translator:
   prev_code_dropout: 0.0
+  audio_encoder: conv       # dilated causal convs over the frames, one vector per code window
+  encoder_width: 256
+  encoder_blocks: 4         # dilations 1, 2, 4, 8: 32 frames (1.07 s) of context
+  encoder_kernel: 3
+  encoder_dilation_growth: 2
+  onset: true               # a 65th input per frame: the onset strength (model/features.py)
+  lookahead_windows: 0      # 0..3 windows of future audio (133 ms each, added latency)
   retention:
     dim: 256
-    heads: 8
-    layers: 2
+    heads: 16
+    layers: 16
     ffn_dim: 512
     value_factor: 2
     dropout: 0.1

@@ -135,3 +135,30 @@ def test_bad_checkpoints_fail_before_anything_is_written(tiny, tmp_path, capsys)
     with pytest.raises(InputError, match="face.pt: not a readable checkpoint"):
         load_bundle(run)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mixed", "other", "run"]
+
+
+def test_conv_encoder_export_has_the_encoder_cache_and_the_onset_features(tmp_path_factory):
+    """translator.audio_encoder conv + onset: model.json says so (features.onset, the cache size),
+    the step graph takes and returns the encoder cache, and the export's own check (torch vs
+    onnxruntime over a clip) passed when the directory was written."""
+    from tests.fakes.tiny_model import tiny_conv_model
+
+    conv = tiny_conv_model(tmp_path_factory)
+    meta = json.loads((conv.model_dir / METADATA_FILE).read_text())
+    tr = meta["translator"]
+    bundle = load_bundle(conv.run_dir)
+    assert tr["audio_encoder"] == "conv" and tr["lookahead_windows"] == 0
+    assert tr["encoder_cache_size"] == bundle.translator.encoder_cache_size > 0
+    assert meta["features"]["onset"] is True and bundle.features.onset is True
+    assert tr["config"]["onset"] is True and tr["config"]["encoder_width"] == 24
+    cpu = ["CPUExecutionProvider"]
+    sess = ort.InferenceSession(str(conv.model_dir / "translator_step.onnx"), providers=cpu)
+    ins = {i.name: i.shape for i in sess.get_inputs()}
+    assert list(ins) == ["mfcc_window", "speaker", "prev_code", "state", "enc_cache", "cos", "sin"]
+    assert ins["mfcc_window"] == [1, 4, 65] and ins["enc_cache"] == [1, tr["encoder_cache_size"]]
+    assert [o.name for o in sess.get_outputs()] == ["logits", "new_state", "new_enc_cache"]
+    face = ort.InferenceSession(str(conv.model_dir / "face_step.onnx"), providers=cpu)
+    assert face.get_inputs()[0].shape[2] == 64  # the face takes the MFCC without the onset
+    # a linear model's metadata keeps today's meaning
+    lin = json.loads((tiny_model(tmp_path_factory).model_dir / METADATA_FILE).read_text())["translator"]
+    assert (lin["audio_encoder"], lin["encoder_cache_size"], lin["lookahead_windows"]) == ("linear", 0, 0)

@@ -23,6 +23,7 @@ from speechact.model.runtime import (
     MotionEngine,
     OnnxRunner,
     TorchRunner,
+    _zeros_state,
     decode_random_codes,
     generate_offline,
     padding_samples,
@@ -352,3 +353,134 @@ def test_the_live_path_runs_without_torch(tiny, torch_runner):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip() == "ok 300"
+
+
+# --- the conv audio encoder and the onset channel (issue 16.1) ---------------------------------
+
+
+@pytest.fixture(scope="module")
+def conv(tmp_path_factory):
+    from tests.fakes.tiny_model import tiny_conv_model
+
+    return tiny_conv_model(tmp_path_factory)
+
+
+def test_conv_encoder_model_streams_exactly_and_matches_torch(conv, speech):
+    """The conv encoder's cache travels in the runner's state: streaming in odd blocks = offline,
+    and onnxruntime = torch (codes equal, motion to float32 rounding); the engine's feature
+    windows carry the onset channel, the face takes the 64 MFCC."""
+    onnx_r, torch_r = OnnxRunner(conv.model_dir), TorchRunner(conv.run_dir)
+    meta = onnx_r.meta
+    assert (meta.audio_encoder, meta.features.onset, meta.features.num_features) == ("conv", True, 65)
+    assert meta.encoder_cache_size == torch_r.translator.encoder_cache_size > 0
+    state, _, _ = _zeros_state(meta)
+    assert isinstance(state, tuple) and state[1].shape == (1, meta.encoder_cache_size)
+    x = speech[:40000]
+    ref = generate_offline(onnx_r, x)
+    for blocks in ([1, 7, 5000, 13], [1600]):
+        got = _stream(onnx_r, x, blocks)
+        np.testing.assert_array_equal(got["codes"], ref["codes"])
+        _assert_motion_close(got, ref, torch_r, f"conv encoder, blocks {blocks} vs offline")
+    other = _stream(torch_r, x, [320])
+    np.testing.assert_array_equal(other["codes"], ref["codes"])
+    _assert_motion_close(other, ref, torch_r, "conv encoder, torch vs onnxruntime")
+
+
+def test_metadata_without_the_encoder_keys_is_the_linear_encoder(tiny, conv):
+    """model.json written before the conv encoder (no audio_encoder / encoder_cache_size /
+    lookahead_windows, no features.onset) means today's linear encoder; a conv model whose
+    metadata lost its cache size is refused naming the key."""
+    d = json.loads((tiny.model_dir / METADATA_FILE).read_text())
+    for key in ("audio_encoder", "encoder_cache_size", "lookahead_windows"):
+        d["translator"].pop(key, None)
+    d["features"].pop("onset", None)
+    meta = ModelMeta.from_dict(d, require_graphs=False)
+    assert (meta.audio_encoder, meta.encoder_cache_size, meta.lookahead_windows) == ("linear", 0, 0)
+    assert meta.features.num_features == 64 and meta.translator_inputs[3:5] == ("state", "cos")
+    c = json.loads((conv.model_dir / METADATA_FILE).read_text())
+    del c["translator"]["encoder_cache_size"]
+    with pytest.raises(InputError, match=r"key 'translator': missing key 'encoder_cache_size'"):
+        ModelMeta.from_dict(c, require_graphs=False)
+    c["translator"].update(encoder_cache_size=10, lookahead_windows=5)
+    with pytest.raises(InputError, match=r"'lookahead_windows' must be 0..3, got 5"):
+        ModelMeta.from_dict(c, require_graphs=False)
+
+
+def test_a_conv_graph_behind_linear_metadata_is_refused(conv, tmp_path):
+    d = tmp_path / "model"
+    shutil.copytree(conv.model_dir, d)
+    meta = json.loads((d / METADATA_FILE).read_text())
+    meta["translator"]["audio_encoder"] = "linear"
+    (d / METADATA_FILE).write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=r"translator_step.onnx: graph inputs .*enc_cache.*encoder: linear"):
+        OnnxRunner(d)
+
+
+class _PrevCodes:
+    """Our runner, recording the previous code each translator step is given."""
+
+    def __init__(self, runner):
+        self._runner, self.prev = runner, []
+
+    def __getattr__(self, name):
+        return getattr(self._runner, name)
+
+    def translator_step(self, mfcc_window, speaker, prev_code, state, cos, sin):
+        self.prev.append(int(prev_code))
+        return self._runner.translator_step(mfcc_window, speaker, prev_code, state, cos, sin)
+
+
+def test_sampling_starts_from_a_seeded_random_code_and_argmax_from_bos(onnx_runner, speech):
+    meta = onnx_runner.meta
+    x = speech[:8000]
+    for temperature in (0.0, 1.0):
+        rng = np.random.Generator(np.random.PCG64(3))
+        first = meta.bos if temperature == 0 else int(rng.integers(meta.num_codes))
+        offline = _PrevCodes(onnx_runner)
+        generate_offline(offline, x, temperature=temperature, seed=3)
+        streamed = _PrevCodes(onnx_runner)
+        engine = MotionEngine(streamed, temperature=temperature, seed=3)
+        engine.push(x)
+        engine.flush()
+        assert offline.prev[0] == streamed.prev[0] == first
+        assert offline.prev[1:] == streamed.prev[1 : len(offline.prev)]
+
+
+def test_lookahead_model_streams_exactly_and_delays_its_frames_by_d_windows(tmp_path_factory, speech):
+    """lookahead_windows = 2 (issue 16.5): the engine decodes code n when audio window n + 2 is in,
+    so frames leave two windows (267 ms) later than without it; streaming = offline, and the codes
+    are the torch translator's own ``generate`` over the same features (training's semantics)."""
+    from speechact.model.features import mfcc_frames
+    from tests.fakes.tiny_model import tiny_conv_model
+
+    la = tiny_conv_model(tmp_path_factory, lookahead_windows=2)
+    onnx_r, torch_r = OnnxRunner(la.model_dir), TorchRunner(la.run_dir)
+    meta = onnx_r.meta
+    assert meta.lookahead_windows == 2 and abs(meta.lookahead_s - 8 / 30) < 1e-12
+    x = speech[:24000]  # 45 frames: 12 windows, the last one partial
+    ref = generate_offline(onnx_r, x, vad=False, idle=False)
+    assert ref["poses"].shape[0] == num_frames(x.shape[0]) and ref["codes"].shape == (12,)
+    for blocks in ([1, 7, 5000, 13], [533]):
+        got = _stream(onnx_r, x, blocks, vad=False, idle=False)
+        np.testing.assert_array_equal(got["codes"], ref["codes"])
+        _assert_motion_close(got, ref, torch_r, f"lookahead 2, blocks {blocks} vs offline")
+    # the same codes as the torch translator decoding the padded features itself
+    pad = padding_samples(x.shape[0], 4, meta.features, extra_windows=2)
+    feats = mfcc_frames(np.concatenate([x, np.zeros(pad, np.float32)]), meta.features)[: (12 + 2) * 4]
+    with torch.no_grad():
+        codes = torch_r.translator.generate(torch.from_numpy(feats)[None], torch.tensor([0]))
+    np.testing.assert_array_equal(codes[0].numpy(), ref["codes"])
+    # frames of window n leave with the block that completes audio window n + 2
+    engine = MotionEngine(onnx_r, vad=False, idle=False)
+    block, seen = 800, {}
+    for i in range(0, 24000, block):
+        for f in engine.push(x[i : i + block], arrival_s=float(i)):
+            seen[f.index] = f.origin_s
+    assert engine.stats()["lookahead_ms"] == pytest.approx(266.667, abs=1e-3)
+    assert seen and max(seen) < 4 * (12 - 2)  # the last two windows wait for the flush
+    for index, origin in seen.items():
+        need = 4 * (index // 4 + 1 + 2)
+        first = next(i for i in range(0, 24000, block) if frames_complete(i + block) >= need)
+        assert origin == float(first), f"frame {index}"
+    tail = engine.flush(arrival_s=1e6)
+    assert len(seen) + len(tail) == num_frames(x.shape[0])

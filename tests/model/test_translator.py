@@ -3,6 +3,7 @@ and the recurrent step through ONNX export + onnxruntime."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -323,3 +324,220 @@ def test_config_round_trip_and_bad_input():
         tr(torch.zeros(1, 8, 64), torch.tensor([0]), torch.full((1, 2), TINY.bos + 1))
     with pytest.raises(InputError, match="std"):
         tr.set_mfcc_stats(torch.zeros(64), torch.zeros(64))
+
+
+# --- the conv audio encoder, the onset channel, the lookahead (issue 16.1, 16.5) ----------------
+
+CONV = TranslatorConfig(
+    num_codes=48,
+    num_speakers=3,
+    retention=RetentionConfig(dim=32, heads=4, layers=2, ffn_dim=64, dropout=0.0),
+    audio_encoder="conv",
+    encoder_width=24,
+    encoder_blocks=3,
+    onset=True,
+)
+
+
+def _features(cfg: TranslatorConfig, batch: int, windows: int, seed: int = 1) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn(batch, windows * cfg.w_m, cfg.in_features, generator=gen) * 40.0 - 3.0
+
+
+def _stats_translator(cfg: TranslatorConfig, seed: int = 0) -> Translator:
+    torch.manual_seed(seed)
+    tr = Translator(cfg).eval()
+    tr.set_mfcc_stats(torch.full((cfg.in_features,), -3.0), torch.full((cfg.in_features,), 40.0))
+    return tr
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        CONV,
+        dataclasses.replace(CONV, lookahead_windows=2),
+        dataclasses.replace(TINY, onset=True, lookahead_windows=1),
+    ],
+    ids=["conv-onset", "conv-onset-lookahead2", "linear-onset-lookahead1"],
+)
+def test_conv_encoder_onset_and_lookahead_modes_agree(cfg):
+    """Parallel = chunkwise (uneven chunks, one inside the lookahead warm-up) = recurrent (warm-up
+    steps, then one step per audio window) for the conv encoder with its cache, with the onset
+    channel, and with a lookahead of d windows (N audio windows -> N - d codes)."""
+    tr = _stats_translator(cfg)
+    b, windows, d = 2, 23, cfg.lookahead_windows
+    n = windows - d
+    mfcc, speaker = _features(cfg, b, windows), torch.tensor([0, 2])
+    codes = torch.randint(0, cfg.num_codes, (b, n), generator=torch.Generator().manual_seed(2))
+    prev = shift_codes(codes, cfg.bos)
+    w = cfg.w_m
+    with torch.no_grad():
+        logits = tr(mfcc, speaker, prev)
+        assert logits.shape == (b, n, cfg.num_codes)
+        state = tr.init_state(b)
+        assert isinstance(state, tuple) == (cfg.audio_encoder == "conv")
+        for m in range(d):
+            state = tr.warmup_step(mfcc[:, m * w : (m + 1) * w], state)
+        cos, sin = rotary_cos_sin(np.arange(n), cfg)
+        steps = []
+        for i in range(n):
+            window = mfcc[:, (i + d) * w : (i + d + 1) * w]
+            lg, state = tr.step(window, speaker, prev[:, i], state, cos[i], sin[i])
+            steps.append(lg)
+        state_c, chunks, start = tr.init_state(b), [], 0
+        for size in (1, 6, 1, 15):  # audio windows per chunk
+            first, stop = max(0, start - d), start + size - d
+            audio = mfcc[:, start * w : (start + size) * w]
+            lg, state_c = tr.forward_chunk(audio, speaker, prev[:, first : max(first, stop)], state_c, start)
+            chunks.append(lg)
+            start += size
+        assert start == windows
+        # and the training call with a carried state: the same chunks through forward(state=...)
+        state_f, parts, start = tr.init_state(b), [], 0
+        for size in (9, 14):
+            first, stop = max(0, start - d), start + size - d
+            audio = mfcc[:, start * w : (start + size) * w]
+            lg, state_f = tr(audio, speaker, prev[:, first:stop], state_f, start)
+            parts.append(lg)
+            start += size
+    enc = tr.audio_enc.receptive_field_frames if cfg.audio_encoder == "conv" else w
+    tol = {"n": max(w * cfg.in_features, enc * cfg.encoder_width // 4), "layers": cfg.retention.layers + 8}
+    assert_f32_close(torch.stack(steps, dim=1), logits, **tol, what="recurrent vs parallel logits")
+    assert_f32_close(torch.cat(chunks, dim=1), logits, **tol, what="chunkwise vs parallel logits")
+    assert_f32_close(torch.cat(parts, dim=1), logits, **tol, what="forward(state) vs parallel logits")
+    assert tr.generate(mfcc, speaker).shape == (b, n)
+
+
+def test_conv_encoder_is_causal_and_the_lookahead_sees_d_windows_ahead():
+    """Code n changes with audio window n + d and never with a later one; the conv encoder reaches
+    back over its receptive field (earlier windows matter, unlike the linear encoder's)."""
+    for d in (0, 2):
+        cfg = dataclasses.replace(CONV, lookahead_windows=d)
+        tr = _stats_translator(cfg, seed=3)
+        windows, w = 12, cfg.w_m
+        mfcc, speaker = _features(cfg, 1, windows, seed=5), torch.tensor([1])
+        prev = torch.full((1, windows - d), cfg.bos)
+        with torch.no_grad():
+            base = tr(mfcc, speaker, prev)
+            for k in (3, 7):  # perturb audio window k
+                other = mfcc.clone()
+                other[:, k * w : (k + 1) * w] += 25.0
+                changed = (tr(other, speaker, prev) - base).abs().amax(dim=(0, 2)) > 1e-4  # per code
+                code = k - d  # the first code that sees window k
+                assert not changed[: max(0, code)].any(), f"d={d}: window {k} leaked into an earlier code"
+                assert changed[code], f"d={d}: code {code} ignores audio window {k}"
+        assert tr.audio_enc.receptive_field_frames == 2 * (1 + 1 + 2 + 4) + w
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")  # torch.export internals (treespec)
+def test_conv_step_exports_to_onnx_with_the_encoder_cache(tmp_path):
+    """The conv encoder's step graph has the cache as an extra input/output; 12 chained steps in
+    onnxruntime (state and cache fed back) match torch."""
+    cfg = CONV
+    tr = _stats_translator(cfg, seed=4)
+    step = TranslatorStep(tr).eval()
+    assert step.input_names == ("mfcc_window", "speaker", "prev_code", "state", "enc_cache", "cos", "sin")
+    path = tmp_path / "translator_step.onnx"
+    torch.onnx.export(
+        step,
+        step.example_inputs(batch=1),
+        str(path),
+        input_names=list(step.input_names),
+        output_names=list(step.output_names),
+        opset_version=17,
+        dynamo=True,
+    )
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    shapes = {i.name: i.shape for i in session.get_inputs()}
+    assert shapes["enc_cache"] == [1, tr.encoder_cache_size] and shapes["mfcc_window"] == [1, 4, 65]
+    mfcc, speaker = _features(cfg, 1, 12, seed=9), torch.tensor([2])
+    state_t = tr.init_state(1)
+    state_o, cache_o = (t.numpy() for t in tr.init_state(1))
+    prev = torch.tensor([cfg.bos])
+    for i in range(12):
+        window = mfcc[:, i * cfg.w_m : (i + 1) * cfg.w_m]
+        cos, sin = rotary_cos_sin(np.array([i]), cfg)
+        with torch.no_grad():
+            logits_t, state_t = tr.step(window, speaker, prev, state_t, cos, sin)
+        feeds = {"mfcc_window": window.numpy(), "speaker": speaker.numpy(), "prev_code": prev.numpy()}
+        feeds.update(state=state_o, enc_cache=cache_o, cos=cos.numpy(), sin=sin.numpy())
+        logits_o, state_o, cache_o = session.run(None, feeds)
+        tol = {"n": max(cfg.w_m * cfg.encoder_width * 3, i + 1), "layers": cfg.retention.layers + 8}
+        assert_f32_close(logits_o, logits_t, **tol, what=f"step {i} logits, onnxruntime vs torch")
+        assert_f32_close(cache_o, state_t[1], **tol, what=f"step {i} encoder cache")
+        prev = logits_t.argmax(-1)
+
+
+def test_conv_and_lookahead_config_validation():
+    assert TranslatorConfig.from_dict(CONV.to_dict()) == CONV
+    default = TranslatorConfig()
+    assert (default.audio_encoder, default.onset, default.lookahead_windows) == ("linear", False, 0)
+    with pytest.raises(InputError, match=r"audio_encoder: expected one of linear, conv, got 'cnn'"):
+        TranslatorConfig(audio_encoder="cnn")
+    with pytest.raises(InputError, match=r"lookahead_windows: expected an integer 0..3, got 4"):
+        TranslatorConfig(lookahead_windows=4)
+    with pytest.raises(InputError, match="encoder_blocks"):
+        TranslatorConfig(encoder_blocks=-1)
+    tr = _stats_translator(CONV)
+    with pytest.raises(InputError, match=r"expected \(B, N \* 4, 65\).*onset"):
+        tr(torch.zeros(1, 8, 64), torch.tensor([0]), torch.zeros(1, 2, dtype=torch.long))
+    with pytest.raises(InputError, match="65 values"):
+        tr.set_mfcc_stats(torch.zeros(64), torch.ones(64))
+    la = _stats_translator(dataclasses.replace(CONV, lookahead_windows=3))
+    with pytest.raises(InputError, match="needs at least 4"):
+        la(torch.zeros(1, 12, 65), torch.tensor([0]), torch.zeros(1, 0, dtype=torch.long))
+
+
+# --- exposure bias and warm-state training (previous-code replacement, random first code, state) ---
+
+
+def test_replace_codes_swaps_the_given_fraction_for_random_codes_reproducibly():
+    from speechact.model.translator import replace_codes
+
+    prev = shift_codes(torch.full((64, 50), 7, dtype=torch.long), TINY.bos)
+    assert replace_codes(prev, 0.0, TINY.num_codes) is prev  # ratio 0: today's teacher forcing
+    a = replace_codes(prev, 0.5, TINY.num_codes, torch.Generator().manual_seed(3))
+    b = replace_codes(prev, 0.5, TINY.num_codes, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+    changed = (a != prev).float().mean().item()
+    # a replaced input keeps its value with probability 1/num_codes: about 0.5 * (1 - 1/48) change
+    assert 0.45 < changed < 0.53
+    assert int(a.min()) >= 0 and int(a.max()) <= TINY.bos
+    assert (a[:, 0] != TINY.bos).any()  # window 0 also learns to start from a random code
+    assert int(a[a != prev].max()) < TINY.num_codes  # replacements are real codes, never BOS
+    with pytest.raises(InputError, match="prev_code_replace"):
+        replace_codes(prev, 1.0, TINY.num_codes)
+
+
+def test_sampling_starts_from_a_seeded_random_code_and_argmax_from_bos():
+    tr = _translator()
+    with torch.no_grad():
+        tr.code_emb.weight.mul_(100.0)  # make the previous code matter
+    mfcc, speaker = _mfcc(1, 12), torch.tensor([1])
+    greedy = tr.generate(mfcc, speaker)
+    with torch.no_grad():
+        assert torch.equal(tr(mfcc, speaker, shift_codes(greedy, TINY.bos)).argmax(-1), greedy)
+    firsts = set()
+    for seed in range(6):
+        codes = tr.generate(mfcc, speaker, temperature=1.0, top_k=1, seed=seed)  # top_k 1: argmax
+        first = torch.randint(0, TINY.num_codes, (1,), generator=torch.Generator().manual_seed(seed))
+        prev = torch.cat([first.view(1, 1), codes[:, :-1]], dim=1)
+        with torch.no_grad():
+            assert torch.equal(tr(mfcc, speaker, prev).argmax(-1), codes)
+        firsts.add(int(codes[0, 0]))
+    assert len(firsts) > 1  # the start depends on the seed
+
+
+def test_forward_with_a_state_continues_the_stream_like_one_parallel_pass():
+    tr = _translator()
+    mfcc, speaker = _mfcc(2, 20), torch.tensor([0, 2])
+    codes = torch.randint(0, TINY.num_codes, (2, 20), generator=torch.Generator().manual_seed(4))
+    prev = shift_codes(codes, TINY.bos)
+    with torch.no_grad():
+        whole = tr(mfcc, speaker, prev)
+        a, state = tr(mfcc[:, :48], speaker, prev[:, :12], tr.init_state(2), 0)
+        b, state = tr(mfcc[:, 48:], speaker, prev[:, 12:], state, 12)
+    tol = {"n": TINY.w_m * TINY.mfcc_dim, "layers": TINY.retention.layers + 2}
+    assert_f32_close(torch.cat([a, b], dim=1), whole, **tol, what="two chunks with the state carried")
