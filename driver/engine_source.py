@@ -18,6 +18,10 @@ stats JSON):
 - ``deadline_misses``: code windows handed on more than one window period (w_m / 30 s =
   133 ms) after the audio that completed them arrived: the engine did not keep up with real
   time there (a live stream would fall behind; under --fast it means one step took that long).
+- ``speech_prob``: the voice-activity detector's speaking probability of the latest frame
+  (``speechact.model.vad``; the status line shows it as ``speech 0.93``), ``speech_fraction``:
+  the share of frames so far at or above its threshold (0.5), when the engine runs a detector.
+- ``expressiveness``: the gesture scale the engine runs with (``--expressiveness``).
 
 Nothing here imports torch.
 """
@@ -31,6 +35,7 @@ from pathlib import Path
 from speechact.model.features import SAMPLE_RATE_HZ
 from speechact.model.frame import MotionFrame
 from speechact.model.runtime import MotionEngine, TimeSeries, open_runner
+from speechact.model.vad import SPEECH_THRESHOLD
 
 
 class EngineSource:
@@ -53,6 +58,9 @@ class EngineSource:
         self._window_s = engine.meta.window_s
         self._latency = TimeSeries()
         self._closed = False
+        self._speech_prob: float | None = None  # latest frame's
+        self._speech_frames = 0
+        self._prob_frames = 0
 
     def _emit(self, frames: list[MotionFrame]) -> list[MotionFrame]:
         now = self._clock()
@@ -63,6 +71,10 @@ class EngineSource:
                 self._latency.add(late_s)
                 if f.index % w_m == 0 and late_s > self._window_s:
                     self._misses += 1
+            if f.speech_prob is not None:
+                self._speech_prob = f.speech_prob
+                self._prob_frames += 1
+                self._speech_frames += f.speech_prob >= SPEECH_THRESHOLD
         self._frames += len(frames)
         return frames
 
@@ -97,6 +109,9 @@ class EngineSource:
             "step_ms": self.engine.window_s.percentiles_ms(),
             "latency_ms": self._latency.percentiles_ms(),
             "deadline_misses": self._misses,
+            "speech_prob": self._speech_prob,
+            "speech_fraction": self._speech_frames / self._prob_frames if self._prob_frames else None,
+            "expressiveness": getattr(self.engine, "expressiveness", None),
         }
 
     def stats(self) -> dict:
@@ -107,6 +122,8 @@ class EngineSource:
             status += f" rtf {s['rtf']:.3f}"
         if lat is not None:
             status += f" latency {lat:.0f}ms"
+        if s["speech_prob"] is not None:
+            status += f" speech {s['speech_prob']:.2f}"
         return {
             "kind": "engine",
             "summary": s,
@@ -119,7 +136,7 @@ class EngineSource:
 def engine_source_from_args(args) -> EngineSource:
     """``speechact stream --audio ...``: open the model and the audio source (errors come here,
     before any sink opens). Reads args.audio, fast, block_ms, stdin_format, model, speaker, seed,
-    temperature."""
+    temperature, expressiveness."""
     from speechact.driver.audio import open_audio_source
 
     runner = open_runner(Path(args.model) if args.model else None, threads=getattr(args, "threads", 1) or 1)
@@ -129,6 +146,7 @@ def engine_source_from_args(args) -> EngineSource:
         temperature=args.temperature,
         top_k=getattr(args, "top_k", None),
         seed=args.seed,
+        expressiveness=getattr(args, "expressiveness", 1.0),
     )
     audio = open_audio_source(
         args.audio, args.block_ms, realtime=not args.fast, stdin_format=getattr(args, "stdin_format", None)

@@ -64,6 +64,14 @@ from speechact.model.features import (
     num_frames,
 )
 from speechact.model.frame import MotionFrame
+from speechact.model.idle import (
+    LEVEL_FLOOR_DB,
+    FrameLevelStream,
+    IdleLibrary,
+    MotionShaper,
+    check_expressiveness,
+    frame_levels_db,
+)
 
 __all__ = [
     "DEFAULT_MODEL_DIR",
@@ -626,7 +634,43 @@ class TimeSeries:
         return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-STAGES = ("features", "translator", "decoder", "gp", "face")
+STAGES = ("features", "vad", "translator", "decoder", "gp", "face", "shaping")
+
+
+def _check_vad_in_time(cfg: MfccConfig, window_samples: int) -> None:
+    """The speaking probability of a frame must be ready when its MFCC frame is (so that the
+    VAD adds no latency): true for the default features (n_fft 2048) and Silero's 512-sample
+    windows; a model exported with a much shorter MFCC window would break it."""
+    from speechact.model import features as feat
+    from speechact.model import vad
+
+    # The VAD's count only rises when a window completes, so the worst moments are just before
+    # that; two whole periods of the framings (25 windows = 24 frames for 512) cover them all.
+    period = SAMPLE_RATE_HZ // math.gcd(layout.MOTION_FPS * window_samples, SAMPLE_RATE_HZ)
+    ends = [m * window_samples - 1 for m in range(1, 2 * period + 2)]
+    if any(vad.frames_complete(s, window_samples) < feat.frames_complete(s, cfg) for s in ends):
+        raise InputError(
+            f"model features n_fft {cfg.n_fft}: the voice-activity detector's {window_samples}-sample "
+            "windows would finish after the MFCC frames (it needs n_fft >= 1024); pass vad=False"
+        )
+
+
+def _open_vad(vad_backend):
+    from speechact.model import vad
+
+    backend = vad.SileroOnnxBackend() if vad_backend is None else vad_backend
+    return vad.VadStream(backend)
+
+
+def _open_shaper(idle, expressiveness: float, seed: int) -> MotionShaper | None:
+    """idle: True (the bundled library), an ``IdleLibrary``, a library path, or False (none)."""
+    expressiveness = check_expressiveness(expressiveness, "expressiveness (--expressiveness)")
+    if idle is False:
+        if expressiveness != 1.0:
+            raise InputError("expressiveness scales gestures around the idle pose: it needs idle on")
+        return None
+    library = idle if isinstance(idle, IdleLibrary) else IdleLibrary.load(None if idle is True else idle)
+    return MotionShaper(library, expressiveness=expressiveness, seed=seed)
 
 
 class MotionEngine:
@@ -638,11 +682,18 @@ class MotionEngine:
     ``top_k`` largest logits when given; ``seed`` seeds the sampler (PCG64).
     clock: the monotonic clock used for ``origin_s`` when ``push`` gets no ``arrival_s``.
 
+    vad: True = Silero VAD (``speechact.model.vad``) on the same samples, or a ``VadBackend``;
+    each frame then carries ``speech_prob``. False: no detector (``speech_prob`` None, no idle).
+    idle: True = the bundled idle library (``speechact.model.idle``), an ``IdleLibrary`` or a
+    library path: in non-speech the body settles into the idle, and gesture size follows the
+    voice's loudness; False = the model's raw motion. expressiveness: gesture amplitude around
+    the idle pose, 0 (idle only) .. 2 (default 1; 0.5 = half-size gestures), timing unchanged.
+
     ``push(samples, arrival_s=None)``: 16 kHz mono samples (any block size); returns the frames
     that became complete, each with ``origin_s`` = the arrival time of the block that completed
     its window (the last audio it depends on). ``flush()`` ends the stream (see the module
     docstring); ``reset(seed=None)`` starts a new one (new seed, or the constructor's).
-    ``stats()``: windows, frames, compute time per stage.
+    ``stats()``: windows, frames, speech frames, compute time per stage.
     """
 
     def __init__(
@@ -653,6 +704,10 @@ class MotionEngine:
         top_k: int | None = None,
         seed: int = 0,
         clock: Callable[[], float] = time.monotonic,
+        *,
+        vad=True,
+        idle=True,
+        expressiveness: float = 1.0,
     ) -> None:
         self.runner = runner
         self.meta = meta = runner.meta
@@ -665,6 +720,15 @@ class MotionEngine:
         w_m, f = meta.w_m, meta.features.n_mfcc
         self._window = np.zeros((w_m, f), np.float32)  # MFCC frames of the window being filled
         self._poses = np.zeros((w_m, layout.POSE_DIM), np.float32)
+        self._vad = None
+        if vad is not False:
+            self._vad = _open_vad(None if vad is True else vad)
+            _check_vad_in_time(meta.features, self._vad.window_samples)
+        elif idle is not False:
+            raise InputError("the idle needs the voice-activity detector: pass vad=True or idle=False")
+        self.expressiveness = check_expressiveness(expressiveness, "expressiveness (--expressiveness)")
+        self._shaper = _open_shaper(idle, expressiveness, self.seed)
+        self._level_stream = FrameLevelStream()  # per-frame dBFS for the loudness gain
         self.stage_s = {name: TimeSeries() for name in STAGES}
         self.window_s = TimeSeries()  # model compute per window (all stages but features)
         self.reset(self.seed)
@@ -687,6 +751,14 @@ class MotionEngine:
         self._frames_out = 0
         self._finished = False
         self.codes = array("q")  # the decoded code of every window (compact for day-long streams)
+        self._probs = array("f")  # speaking probabilities of frames not yet emitted
+        self._levels = array("d")  # frame levels (dBFS) of frames not yet emitted
+        self._level_stream.reset()
+        self._speech_frames = 0
+        if self._vad is not None:
+            self._vad.reset()
+        if self._shaper is not None:
+            self._shaper.reset(self.seed)
 
     @property
     def frames_emitted(self) -> int:
@@ -698,8 +770,15 @@ class MotionEngine:
             raise RuntimeError("MotionEngine.push after flush(): call reset() to start a new stream")
         origin = self._clock() if arrival_s is None else float(arrival_s)
         t0 = time.perf_counter()
-        feats = self._mfcc.push(np.asarray(samples, np.float32))  # (k, F)
-        self.stage_s["features"].add(time.perf_counter() - t0)
+        x = np.asarray(samples, np.float32)
+        feats = self._mfcc.push(x)  # (k, F)
+        t1 = time.perf_counter()
+        self.stage_s["features"].add(t1 - t0)
+        if self._vad is not None:
+            self._probs.extend(self._vad.feed(x))  # never fewer frames than the MFCC (checked)
+            self.stage_s["vad"].add(time.perf_counter() - t1)
+        if self._shaper is not None:
+            self._levels.extend(self._level_stream.feed(x))  # complete at each frame's end
         return self._consume(feats, origin, limit=None)
 
     def flush(self, arrival_s: float | None = None) -> list[MotionFrame]:
@@ -713,7 +792,11 @@ class MotionEngine:
         pad = padding_samples(self._mfcc.samples_received, self.meta.w_m, self.meta.features)
         feats = [self._mfcc.push(np.zeros(pad, np.float32))] if pad else []
         feats.append(self._mfcc.flush())
-        self.stage_s["features"].add(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        self.stage_s["features"].add(t1 - t0)
+        if self._vad is not None:
+            self._probs.extend(self._vad.flush())  # frames up to `total`
+            self.stage_s["vad"].add(time.perf_counter() - t1)
         self._finished = True
         return self._consume(np.concatenate(feats), origin, limit=total)
 
@@ -755,19 +838,36 @@ class MotionEngine:
         self.codes.append(code)
         self._poses[:] = poses
         self._poses[:, layout.JAW] = jaw
+        probs = None
+        if self._vad is not None:
+            probs = _window_probs(self._probs, meta.w_m)
+            del self._probs[: min(meta.w_m, len(self._probs))]
+        out_poses, out_trans = self._poses, np.asarray(trans, np.float32)
+        if self._shaper is not None:
+            t5 = time.perf_counter()
+            levels = np.full(meta.w_m, LEVEL_FLOOR_DB)  # past the audio: silence
+            k = min(meta.w_m, len(self._levels))
+            levels[:k] = self._levels[:k]
+            del self._levels[:k]
+            out_poses, out_trans, _ = self._shaper.process(self._poses, out_trans, probs, levels)
+            times["shaping"].add(time.perf_counter() - t5)
         frames = []
         for j in range(meta.w_m):
             n = self._frames_out
             if limit is not None and n >= limit:
                 break
+            prob = None if probs is None else float(probs[j])
+            if prob is not None and prob >= _SPEECH_THRESHOLD:
+                self._speech_frames += 1
             frames.append(
                 MotionFrame(
                     t_s=n / layout.MOTION_FPS,
-                    poses=self._poses[j].copy(),
-                    trans=np.array(trans[j], np.float32),
+                    poses=out_poses[j].copy(),
+                    trans=np.array(out_trans[j], np.float32),
                     expressions=np.array(expressions[j], np.float32),
                     index=n,
                     origin_s=origin,
+                    speech_prob=prob,
                 )
             )
             self._frames_out += 1
@@ -782,10 +882,26 @@ class MotionEngine:
             "speaker": self.speaker_name,
             "temperature": self.temperature,
             "seed": self.seed,
+            "vad": self._vad is not None,
+            "idle": self._shaper is not None,
+            "expressiveness": self.expressiveness,
+            "speech_frames": self._speech_frames,
             "window_ms": self.window_s.percentiles_ms(),
             "stage_ms": {k: v.percentiles_ms() for k, v in self.stage_s.items()},
             "stage_total_s": {k: float(sum(v.values)) for k, v in self.stage_s.items()},
         }
+
+
+_SPEECH_THRESHOLD = 0.5  # speechact.model.vad.SPEECH_THRESHOLD (stats: speech frames)
+
+
+def _window_probs(buf, w_m: int) -> np.ndarray:
+    """The first w_m probabilities of ``buf``, clipped to [0, 1]; zeros (non-speech) for frames
+    past the end of the audio (the padding of the last window, never emitted)."""
+    out = np.zeros(w_m, np.float32)
+    k = min(w_m, len(buf))
+    out[:k] = np.frombuffer(buf, np.float32, count=k) if k else out[:0]
+    return np.clip(out, 0.0, 1.0)
 
 
 def padding_samples(n_samples: int, w_m: int, cfg: MfccConfig) -> int:
@@ -852,19 +968,36 @@ def generate_offline(
     top_k: int | None = None,
     progress: bool = False,
     threads: int = 1,
+    *,
+    vad=True,
+    idle=True,
+    expressiveness: float = 1.0,
 ) -> dict[str, np.ndarray]:
     """Motion for a whole clip: dict(poses (T, 165), trans (T, 3), expressions (T, 100)) float32,
-    T = floor(len * 30 / 16000), plus ``codes`` (windows,) int64.
+    T = floor(len * 30 / 16000), plus ``codes`` (windows,) int64 and, with the VAD on,
+    ``speech_prob`` (T,) float32 and ``gesture_weight`` (T,) float32 (the idle stage's blend
+    weight w: 0 = idle pose, 1 = the model's pose; None-free only when idle is on).
 
     model: a runner, an exported model directory, a training run folder, or None (the bundled
-    model). Equal (to float rounding) to streaming the same samples through ``MotionEngine``
-    with the same speaker, seed, temperature and top_k.
+    model). vad, idle, expressiveness: as ``MotionEngine``'s. Equal (to float rounding) to
+    streaming the same samples through ``MotionEngine`` with the same speaker, seed,
+    temperature, top_k, vad, idle and expressiveness.
     """
     runner = _runner_for(model, threads)
     meta = runner.meta
     spk = resolve_speaker(meta, speaker)
     temperature, top_k = _check_decoding(meta, temperature, top_k)
     x = _check_samples(samples_16k)
+    if vad is False and idle is not False:
+        raise InputError("the idle needs the voice-activity detector: pass vad=True or idle=False")
+    shaper = _open_shaper(idle, expressiveness, int(seed))
+    probs = None
+    if vad is not False:
+        from speechact.model import vad as vad_mod
+
+        backend = _default_vad_backend() if vad is True else vad
+        _check_vad_in_time(meta.features, int(backend.window_samples))
+        probs = np.clip(vad_mod.speech_probabilities(x, backend), 0.0, 1.0).astype(np.float32)
     total = num_frames(x.shape[0])
     pad = padding_samples(x.shape[0], meta.w_m, meta.features)
     feats = mfcc_frames(np.concatenate([x, np.zeros(pad, np.float32)]) if pad else x, meta.features)
@@ -890,7 +1023,13 @@ def generate_offline(
             bar.update(1)
     if bar is not None:
         bar.close()
-    poses, trans, expressions = [], [], []
+    poses, trans, expressions, weights = [], [], [], []
+    if probs is not None:
+        probs_padded = np.zeros(windows * w_m, np.float32)  # past the audio: non-speech
+        probs_padded[:total] = probs
+    if shaper is not None:
+        levels_padded = np.full(windows * w_m, LEVEL_FLOOR_DB)  # past the audio: silence
+        levels_padded[:total] = frame_levels_db(x)[:total]
     for a in range(0, windows, OFFLINE_PIECE_WINDOWS):
         b = min(windows, a + OFFLINE_PIECE_WINDOWS)
         points, dec_cache = runner.decode(codes[a:b], dec_cache)
@@ -898,15 +1037,39 @@ def generate_offline(
         jaw, e, face_cache = runner.face(feats[a * w_m : b * w_m], spk, face_cache)
         p = np.array(p, np.float32)
         p[:, layout.JAW] = jaw
+        t = np.asarray(t, np.float32)
+        if shaper is not None:
+            # the engine's per-window call, over many windows at once: elementwise, same bits
+            sl = slice(a * w_m, b * w_m)
+            p, t, w = shaper.process(p, t, probs_padded[sl], levels_padded[sl])
+            weights.append(w.astype(np.float32))
         poses.append(p)
-        trans.append(np.asarray(t, np.float32))
+        trans.append(t)
         expressions.append(np.asarray(e, np.float32))
-    return {
+    out = {
         "poses": np.concatenate(poses)[:total],
         "trans": np.concatenate(trans)[:total],
         "expressions": np.concatenate(expressions)[:total],
         "codes": codes,
     }
+    if probs is not None:
+        out["speech_prob"] = probs
+    if weights:
+        out["gesture_weight"] = np.concatenate(weights)[:total]
+    return out
+
+
+_VAD_BACKENDS: list = []
+
+
+def _default_vad_backend():
+    """One Silero session for the offline calls of this process (``speech_probabilities``
+    resets its state before each clip)."""
+    if not _VAD_BACKENDS:
+        from speechact.model import vad
+
+        _VAD_BACKENDS.append(vad.SileroOnnxBackend())
+    return _VAD_BACKENDS[0]
 
 
 def decode_random_codes(

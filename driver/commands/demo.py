@@ -74,6 +74,14 @@ def register(sub) -> None:
         help=f"viewer/WebSocket port on 127.0.0.1 (default {DEFAULT_PORT}, or any free port if it is taken)",
     )
     p.add_argument("--model", metavar="DIR", help="exported model directory (default: the bundled model)")
+    p.add_argument(
+        "--expressiveness",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="gesture size around the idle pose, timing unchanged: 0 = idle only, "
+        "0.5 = half-size gestures (small robots), 1 = default, up to 2",
+    )
     p.add_argument("--record", metavar="OUT.npz", default="speechact_demo.npz", help="recording path")
     p.add_argument("--stats-json", metavar="PATH", help="write the stream's stats as JSON")
     p.add_argument("--fast", action="store_true", help="do not pace a file in real time")
@@ -114,7 +122,7 @@ def run(args) -> int:
         raise InputError(f"--seconds must be > 0, got {args.seconds}")
     audio_spec = args.audio or str(bundled_speech())
     runner = open_runner(Path(args.model) if args.model else None, threads=1)
-    engine = MotionEngine(runner)
+    engine = MotionEngine(runner, expressiveness=args.expressiveness)
     audio = open_audio_source(audio_spec, 20.0, realtime=not args.fast)
     source = EngineSource(audio, engine)
     record = Path(args.record).resolve()

@@ -56,6 +56,14 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    p.add_argument(
+        "--expressiveness",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="gesture size around the idle pose, timing unchanged: 0 = idle only, "
+        "0.5 = half-size gestures (small robots), 1 = default, up to 2",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -78,7 +86,13 @@ def run(args) -> int:
     audio = FileAudioSource(args.audio, READ_BLOCK_MS, realtime=False)
     try:
         runner = open_runner(Path(args.model) if args.model else None, threads=args.threads)
-        engine = MotionEngine(runner, speaker=args.speaker, temperature=args.temperature, seed=args.seed)
+        engine = MotionEngine(
+            runner,
+            speaker=args.speaker,
+            temperature=args.temperature,
+            seed=args.seed,
+            expressiveness=args.expressiveness,
+        )
         total_s = sf.info(str(args.audio)).duration
         frames = generate_to_file(audio, engine, out, total_s=total_s, progress=not args.quiet)
     finally:

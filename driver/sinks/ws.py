@@ -12,12 +12,14 @@ Protocol (schema ``speechact.avatar``, version 1). Connect to ``ws://HOST:PORT/`
   z forward, metres).
 - Then one message per frame. JSON (text): ``{"type": "frame", "index", "t_s", "poses" [165
   axis-angle rad, BEAT2 layout], "trans" [3 m], "expressions" [100 FLAME], "joints" [165:
-  x, y, z m per joint], "robots": {sink: {joint: rad} | null}}`` with values rounded to 6
-  decimals (``robots`` only when a robot sink is attached). Binary: ``BINARY_HEADER`` =
+  x, y, z m per joint], "speech_prob": 0..1 | null, "robots": {sink: {joint: rad} | null}}``
+  with values rounded to 6 decimals (``robots`` only when a robot sink is attached;
+  ``speech_prob``: the voice-activity detector's speaking probability for the frame's audio,
+  null when no detector ran, e.g. replayed motion). Binary: ``BINARY_HEADER`` =
   ``<4sId`` (magic ``b"SAF1"``, uint32 frame index, float64 ``t_s``; 16 bytes), then float32
   little-endian ``poses[165] trans[3] expressions[100] joints[165]`` (1748 bytes in all); the
   hello's ``binary`` entry lists each field's byte offset and count. Binary frames carry no
-  robot commands (ask for JSON for those).
+  robot commands and no ``speech_prob`` (the layout stays fixed; ask for JSON for those).
 - Origin: browsers send the page's origin with the upgrade request, and any page the user has
   open may try to connect. Accepted by default: no ``Origin`` (non-browser clients) and the
   loopback origins ``http(s)://localhost|127.0.0.1|[::1]`` with any port (which includes the
@@ -221,6 +223,7 @@ def encode_json_frame(frame: MotionFrame, joints: np.ndarray, robots: dict | Non
         "trans": np.round(np.asarray(frame.trans, np.float64), JSON_DECIMALS).tolist(),
         "expressions": np.round(np.asarray(frame.expressions, np.float64), JSON_DECIMALS).tolist(),
         "joints": np.round(np.asarray(joints, np.float64).reshape(-1), JSON_DECIMALS).tolist(),
+        "speech_prob": None if frame.speech_prob is None else round(float(frame.speech_prob), JSON_DECIMALS),
     }
     if robots is not None:
         msg["robots"] = {
