@@ -16,8 +16,10 @@
 - Feetech servos have no reboot instruction and no bus watchdog: a servo that tripped a
   protection (its torque is unloaded) is re-enabled once its Status reads clear; a process that
   dies leaves the servos at their last goal with torque on, which the bus guard covers.
-- A servo that stops answering is reported (``BusTimeout``), dropped from the sync read and
-  probed at most one per ``PROBE_SPACING_S``; the port vanishing is retried every
+- A servo that stops answering is reported (``BusTimeout``), dropped from the sync read and the
+  sync write (with no watchdog, a servo that heard goals we could not see it take would jump to
+  the newest when it is back), probed at most one per ``PROBE_SPACING_S`` and restarted from
+  its own position when it answers again; the port vanishing is retried every
   ``reconnect_interval_s`` and given up after ``reconnect_timeout_s`` (``BusDisconnected``).
 """
 
@@ -480,8 +482,11 @@ class FeetechBus(Bus):
             sign = self._sign.get("goal_position")
             for name, rad in positions.items():
                 s = self._servos[name]
-                if s.state == "error":
-                    continue  # torque is unloaded there: a goal now would be a jump when it comes back
+                if s.state != "ok":
+                    # error: torque is unloaded there. silent: with no watchdog to stop it, a servo
+                    # that hears goals we cannot see it take would jump to the current one the
+                    # moment it is back. Either way it restarts from its own position (``poll``).
+                    continue
                 ticks = min(max(s.model.rad_to_ticks(rad), s.min_tick), s.max_tick)
                 s.last_goal_ticks = ticks
                 raw = encode_sign_magnitude(ticks, sign)
@@ -547,8 +552,8 @@ class FeetechBus(Bus):
     def poll(self, now_s: float) -> list[str]:
         """Reconnect, probe silent servos, re-enable servos whose status cleared (never blocks long).
 
-        Returns the joints that came back *not* where the last command left them: the controller
-        restarts their commands from their present positions.
+        Returns the joints that came back (answering again, status cleared, port reconnected): they
+        heard no goals meanwhile, so the controller restarts them from their present positions.
         """
         with self._lock:
             if not self._connected:
@@ -579,27 +584,15 @@ class FeetechBus(Bus):
                     self._note_error(s, bits)
                 return False
             s.state = "ok"  # before the writes below: their replies must not re-flag it
-            if was == "silent" and self._still_tracking(s):
-                resync = False  # it heard every goal while we could not hear it: carry on
-            else:
-                self._configure(s, eeprom=False)
-                if self._torque_wanted:
-                    self._enable(s)
-                resync = True
+            self._configure(s, eeprom=False)
+            if self._torque_wanted:
+                self._enable(s)
         except BusError:
             s.state = was
             return False
         s.status_bits = 0
         self.log.recovered("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
-        return resync
-
-    def _still_tracking(self, s: _Servo) -> bool:
-        """Torque on and its goal is the last one sent (Feetech servos have no watchdog to trip)."""
-        if not self._torque_wanted or s.last_goal_ticks is None:
-            return False
-        if self._read(s, "torque_enable", tries=1) != 1:
-            return False
-        return abs(self._read(s, "goal_position", tries=1) - s.last_goal_ticks) <= 2
+        return True
 
     def _try_reconnect(self, now_s: float) -> list[str]:
         if not self._reconnect.due(now_s, f"{self.port_name}: port gone"):
