@@ -31,7 +31,6 @@ exactly: the detector sees the same windows in the same order.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Protocol
@@ -93,7 +92,7 @@ def silero_model_path() -> Path:
 class SileroOnnxBackend:
     """Silero VAD on onnxruntime: 512-sample windows at 16 kHz, state as an explicit array.
 
-    ``threads``: onnxruntime intra-op threads (1 on the live path: a window costs ~0.1 ms).
+    ``threads``: onnxruntime intra-op threads (1 on the live path: a window costs ~0.2 ms).
     """
 
     window_samples = SILERO_WINDOW_SAMPLES
@@ -172,15 +171,12 @@ class VadStream:
     A carry buffer holds the samples of the window being filled (less than one window), so
     memory is bounded and the detector sees the same windows whatever the chunking.
 
-    backend: a :class:`VadBackend` (default: a new :class:`SileroOnnxBackend`), or a factory.
+    backend: a :class:`VadBackend` instance (default: a new :class:`SileroOnnxBackend`); the
+    stream owns its state from then on (``reset`` resets it).
     """
 
-    def __init__(self, backend: VadBackend | Callable[[], VadBackend] | None = None) -> None:
-        if backend is None:
-            backend = SileroOnnxBackend()
-        elif callable(backend) and not hasattr(backend, "process"):
-            backend = backend()
-        self.backend = backend
+    def __init__(self, backend: VadBackend | None = None) -> None:
+        self.backend = backend = SileroOnnxBackend() if backend is None else backend
         self.window_samples = w = int(backend.window_samples)
         if w < 1:
             raise ValueError(f"VAD backend window must be >= 1 sample, got {w}")
