@@ -377,3 +377,18 @@ def test_a_data_folder_as_real_reference_is_its_train_split(flat_data):
     assert gt_row["fid_lk"] > 1.0 and gt_row["wrist_acc_ratio"] != pytest.approx(1.0)  # tails vs the rest
     with pytest.raises(InputError, match="not found"):
         evaluate.load_real_reference([flat_data / "missing.npz"], body)
+
+
+def test_cli_noise_test_errors_are_one_line(capsys, tmp_path):
+    from speechact.driver.cli import main
+
+    wav, npz = str(TAKE1.with_suffix(".wav")), str(TAKE1.with_suffix(".npz"))
+    cases = [
+        (["--model", str(tmp_path), "--audio", wav, "--noise-test", "--gt", npz], "cannot take --gt"),
+        (["--pred", npz, "--audio", wav, "--noise-test"], "--noise-test needs --model"),
+        (["--model", str(tmp_path / "nope"), "--audio", wav], "model directory not found"),
+    ]
+    for args, words in cases:
+        rc = main(["eval", *args])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and len(err.splitlines()) == 1 and words in err, (args, err)
