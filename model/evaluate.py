@@ -61,6 +61,9 @@ MOTION_KEYS = (
     "boundary_jerk_ratio",
     "longest_freeze_s",
 )
+# Hands (issue #16), on the finger joints relative to their wrist: FID_k of their kinetic features,
+# mean position error to the ground truth (mm), mean speed (m/s).
+HAND_KEYS = ("fid_k_hands", "hand_err_mm", "hand_speed_m_s")
 # The room-noise test clip (:func:`room_noise_clip`): levels are RMS in dB relative to 1.0 (a
 # full-scale square wave; a full-scale sine is -3 dBFS); speech pieces keep their own level.
 NOISE_STRETCH_S = 4.0  # each non-speech stretch: 1 s of settling + 3 s scored
@@ -555,6 +558,7 @@ class _Scored:
     motion: Motion
     features: np.ndarray  # kinetic features of the FID windows / clips
     beat: dict  # metrics.beat_align output (clip mode) or the first clip's (dataset mode)
+    hand_features: np.ndarray | None = None  # metrics.hand_kinetic_features of the same windows
 
 
 def _clip_row(
@@ -578,7 +582,31 @@ def _clip_row(
     else:
         row["ld"] = row["lvd"] = None
     row["motion_beats"] = int(len(s.beat["motion_beats_s"]))
+    row.update(_hand_row([s.joints], [ref.joints] if ref is not None else None, s.hand_features, ref))
     return row
+
+
+def _hand_row(
+    joints: Sequence[np.ndarray],
+    gt: Sequence[np.ndarray] | None,
+    features: np.ndarray | None,
+    ref: _Scored | np.ndarray | None,
+) -> dict:
+    """The ``HAND_KEYS`` of one motion: clips of (T, 55, 3) joints, the ground truth's clips (or
+    None), the hand features of its FID samples and the real ones (a ``_Scored`` or an array)."""
+    real = ref.hand_features if isinstance(ref, _Scored) else ref
+    frames = np.array([j.shape[0] for j in joints], np.float64)
+    speed = np.array([metrics.hand_speed_m_s(j) for j in joints])
+    err = None
+    if gt is not None:
+        e = np.array([metrics.hand_position_error_m(j, g) for j, g in zip(joints, gt)])
+        err = 1000.0 * float((e * frames).sum() / frames.sum())
+    fid = _fid(real, features) if real is not None and features is not None else None
+    return {
+        "fid_k_hands": fid,
+        "hand_err_mm": err,
+        "hand_speed_m_s": float((speed * frames).sum() / frames.sum()),
+    }
 
 
 def _face_info(face_lm) -> dict:
@@ -651,7 +679,8 @@ def evaluate_clip(
 
     def score(m: Motion) -> _Scored:
         j = joints_of(body, m)
-        return _Scored(j, m, _features(j, fid_wins), metrics.beat_align(j, onsets_s=onsets))
+        hands = np.stack([metrics.hand_kinetic_features(j[w]) for w in fid_wins])
+        return _Scored(j, m, _features(j, fid_wins), metrics.beat_align(j, onsets_s=onsets), hands)
 
     rows: dict[str, dict] = {}
     notes: list[str] = []
@@ -866,6 +895,8 @@ def evaluate_dataset(
             onsets_first = onsets
     t_min = min(p["joints"].shape[0] for p in per["ground_truth"])
     real_feats = np.stack([p["features"] for p in per["ground_truth"]])
+    gt_joints = [p["joints"] for p in per["ground_truth"]]
+    real_hands = np.stack([metrics.hand_kinetic_features(j) for j in gt_joints])
     if reference is None:
         reference = RealReference.from_joints([p["joints"] for p in per["ground_truth"]], "ground truth")
     rows = {}
@@ -880,6 +911,12 @@ def evaluate_dataset(
             "ld": float(np.mean([p["ld"] for p in ps])),
             "lvd": float(np.mean([p["lvd"] for p in ps])),
             **motion_measures([(p["joints"], p["speech"]) for p in ps], reference),
+            **_hand_row(
+                [p["joints"] for p in ps],
+                gt_joints,
+                np.stack([metrics.hand_kinetic_features(p["joints"]) for p in ps]),
+                real_hands,
+            ),
         }
     rows["random_codes"]["source"] = (
         "model_decoder(decode_random_codes)"
@@ -974,6 +1011,10 @@ def format_table(report: dict) -> str:
             f"freeze: speech frames below {report['constants']['freeze_speed_m_s']} m/s; "
             "boundary acc: at code-window boundaries / inside"
         )
+    if any("fid_k_hands" in r for r in report["rows"].values()):
+        lines.append("")
+        lines.extend(_table(report, ["", "FID_k hands", "hand err mm", "hand m/s"], HAND_KEYS))
+        lines.append("hands: the 30 finger joints relative to their wrist")
     c = report["constants"]
     lines.append(f"face: {face['space']}; LD in {face['ld_unit']}, LVD in {face['lvd_unit']}")
     lines.append(f"windows: {report['windows']}")

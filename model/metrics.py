@@ -108,6 +108,7 @@ def metric_constants() -> dict:
         "settle_s": SETTLE_S,
         "freeze_speed_m_s": FREEZE_SPEED_M_S,
         "code_window_frames": CODE_WINDOW_FRAMES,
+        "hand_joints": "the 30 finger joints, each minus its wrist",
     }
 
 
@@ -688,3 +689,40 @@ def boundary_jerk_ratio(
     at_boundary = (phase == 0) | (phase == window_frames - 1)
     b, i = float(mag[at_boundary].mean()), float(mag[~at_boundary].mean())
     return {"boundary_acc_m_s2": b, "inside_acc_m_s2": i, "ratio": b / i if i > 0 else None}
+
+
+# ---------------------------------------------------------------------------------------------
+# Hands (issue #16): finger joints relative to their wrist, so that arm motion does not count
+
+
+# The 30 finger joints (layout.LEFT_HAND / RIGHT_HAND) and the wrist each one hangs from.
+FINGER_INDEX = np.arange(25, 55)
+FINGER_WRIST_INDEX = np.where(FINGER_INDEX < 40, layout.JOINT_INDEX["L_Wrist"], layout.JOINT_INDEX["R_Wrist"])
+
+
+def wrist_relative_fingers(joints: np.ndarray) -> np.ndarray:
+    """(T, 30, 3) m: every finger joint of (T, 55, 3) SMPL-X joints minus its wrist's position
+    (world axes; the hand's own rotation still counts, the arm's travel does not)."""
+    x = _check_joints(joints, min_frames=1)
+    if x.shape[1] != layout.NUM_JOINTS:
+        raise ValueError(f"joints must have the {layout.NUM_JOINTS} SMPL-X joints, got {x.shape[1]}")
+    return x[:, FINGER_INDEX] - x[:, FINGER_WRIST_INDEX]
+
+
+def hand_kinetic_features(joints: np.ndarray, fps: float = MOTION_FPS) -> np.ndarray:
+    """(90,) :func:`kinetic_features` of the wrist-relative finger joints: the features of the
+    hands-only FID_k (``fid_k`` of two sets of these)."""
+    return kinetic_features(wrist_relative_fingers(joints), fps)
+
+
+def hand_position_error_m(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean over frames and finger joints of |p - g| (m), both wrist-relative; (T, 55, 3) each."""
+    p, g = wrist_relative_fingers(pred), wrist_relative_fingers(gt)
+    if p.shape != g.shape:
+        raise ValueError(f"pred and gt must have the same frames, got {p.shape[0]} and {g.shape[0]}")
+    return float(np.linalg.norm(p - g, axis=-1).mean())
+
+
+def hand_speed_m_s(joints: np.ndarray, fps: float = MOTION_FPS) -> float:
+    """Mean speed (m/s) of the wrist-relative finger joints (:func:`joint_speed`)."""
+    return float(joint_speed(wrist_relative_fingers(joints), fps).mean())

@@ -379,6 +379,45 @@ def test_a_data_folder_as_real_reference_is_its_train_split(flat_data):
         evaluate.load_real_reference([flat_data / "missing.npz"], body)
 
 
+# --- hands (issue #16) -------------------------------------------------------------------------
+
+
+def test_every_row_reports_the_hands(clip_report):
+    report, _ = clip_report
+    rows = report["rows"]
+    for k in evaluate.ROWS:
+        for m in evaluate.HAND_KEYS:
+            assert m in rows[k], (k, m)
+    floor, mean, other = rows["ground_truth"], rows["mean_pose"], rows["generated"]
+    assert floor["hand_err_mm"] == 0.0 and floor["fid_k_hands"] < 1e-6
+    assert mean["hand_speed_m_s"] == pytest.approx(0.0, abs=1e-9) and mean["hand_err_mm"] > 1.0
+    assert floor["hand_speed_m_s"] > 0.01  # real fingers move
+    assert other["fid_k_hands"] > 0.0 and other["hand_err_mm"] > 1.0
+    table = evaluate.format_table(evaluate.to_jsonable(report))
+    assert "FID_k hands" in table and "hand err mm" in table
+
+
+def test_hand_row_pools_clips_by_frames():
+    # clip 1 (30 frames): hands still, 10 mm off; clip 2 (60 frames): exact, hands still
+    g1, g2 = np.zeros((30, 55, 3)), np.zeros((60, 55, 3))
+    p1 = g1.copy()
+    p1[:, metrics.FINGER_INDEX, 0] = 0.01
+    r = evaluate._hand_row([p1, g2], [g1, g2], None, None)
+    assert r["hand_err_mm"] == pytest.approx(10.0 * 30 / 90)
+    assert r["hand_speed_m_s"] == 0.0 and r["fid_k_hands"] is None
+
+
+def test_dataset_mode_reports_the_hands(flat_data):
+    def rest_pose(audio: np.ndarray, seed: int) -> dict:
+        frames = int(round(audio.shape[0] * 30 / 16000))
+        return {"poses": np.zeros((frames, 165)), "trans": np.zeros((frames, 3))}
+
+    report, _ = evaluate.evaluate_dataset(flat_data, generate=rest_pose, clip_s=1.0, progress=False)
+    rows = report["rows"]
+    assert rows["ground_truth"]["hand_err_mm"] == 0.0 and rows["ground_truth"]["fid_k_hands"] < 1e-3
+    assert rows["generated"]["hand_speed_m_s"] == 0.0 and rows["generated"]["hand_err_mm"] > 1.0
+
+
 def test_cli_noise_test_errors_are_one_line(capsys, tmp_path):
     from speechact.driver.cli import main
 

@@ -450,3 +450,63 @@ def test_boundary_jerk_ratio_by_hand():
 def test_real_motion_has_no_code_window_boundaries(real):
     for j, _ in real.values():
         assert 0.85 < metrics.boundary_jerk_ratio(j)["ratio"] < 1.15
+
+
+# --- hands (issue #16) -------------------------------------------------------------------------
+
+
+def _hands_on_moving_wrists(frames: int = 30) -> np.ndarray:
+    """Both wrists travel at 1 m/s along x; every finger joint sits 0.1 m above its wrist."""
+    x = np.zeros((frames, layout.NUM_JOINTS, 3))
+    travel = np.arange(frames) / FPS  # 1 m/s
+    for wrist in ("L_Wrist", "R_Wrist"):
+        x[:, layout.JOINT_INDEX[wrist], 0] = travel
+    x[:, metrics.FINGER_INDEX, 0] = travel[:, None]
+    x[:, metrics.FINGER_INDEX, 1] = 0.1
+    return x
+
+
+def test_wrist_relative_fingers_ignore_the_arm():
+    x = _hands_on_moving_wrists()
+    rel = metrics.wrist_relative_fingers(x)
+    assert rel.shape == (30, 30, 3)
+    np.testing.assert_allclose(rel, np.broadcast_to([0.0, 0.1, 0.0], rel.shape), atol=1e-12)
+    assert metrics.hand_speed_m_s(x) == pytest.approx(0.0, abs=1e-9)  # the arm travels, the hand does not
+    assert metrics.FINGER_WRIST_INDEX[0] == layout.JOINT_INDEX["L_Wrist"]
+    assert metrics.FINGER_WRIST_INDEX[-1] == layout.JOINT_INDEX["R_Wrist"]
+
+
+def test_hand_speed_and_position_error_by_hand():
+    x = _hands_on_moving_wrists()
+    y = x.copy()
+    # one finger joint of 30 curls away from its wrist at 0.3 m/s: mean hand speed 0.3 / 30
+    y[:, layout.JOINT_INDEX["R_Index3"], 2] += 0.3 * np.arange(30) / FPS
+    assert metrics.hand_speed_m_s(y) == pytest.approx(0.3 / 30)
+    # position error: that joint is 0.3 t off at frame t (t = 0 .. 29 / 30 s), the others exact
+    expected = (0.3 * np.arange(30) / FPS).mean() / 30
+    assert metrics.hand_position_error_m(y, x) == pytest.approx(expected)
+    assert metrics.hand_position_error_m(x, x) == 0.0
+    with pytest.raises(ValueError, match="same frames"):
+        metrics.hand_position_error_m(x, x[:10])
+
+
+def test_hands_only_fid_sees_finger_motion_and_not_the_arm():
+    rng = np.random.default_rng(0)
+    base = _hands_on_moving_wrists(90)
+    real = []
+    for _ in range(12):
+        clip = base.copy()
+        clip[:, metrics.FINGER_INDEX] += 0.01 * rng.normal(size=(90, 30, 3))
+        real.append(metrics.hand_kinetic_features(clip))
+    real = np.stack(real)
+    assert real.shape == (12, 90)
+    assert metrics.fid_k(real, real) == pytest.approx(0.0, abs=1e-6)
+    # the same hands on an arm that is still: the same features (wrist-relative)
+    still_arm = []
+    for _ in range(12):
+        clip = np.zeros_like(base)
+        clip[:, metrics.FINGER_INDEX, 1] = 0.1
+        clip[:, metrics.FINGER_INDEX] += 0.01 * rng.normal(size=(90, 30, 3))
+        still_arm.append(metrics.hand_kinetic_features(clip))
+    frozen = np.stack([metrics.hand_kinetic_features(base)] * 12)  # hands that never move
+    assert metrics.fid_k(real, np.stack(still_arm)) < 0.1 * metrics.fid_k(real, frozen)
