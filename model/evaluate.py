@@ -219,21 +219,30 @@ def _runtime_function(name: str, purpose: str):
 
 
 def runtime_generate(
-    model_dir: Path, audio: np.ndarray, *, speaker: str | None, seed: int, temperature: float
+    model_dir: Path,
+    audio: np.ndarray,
+    *,
+    speaker: str | None,
+    seed: int,
+    temperature: float,
+    idle: bool = True,
 ) -> dict:
     """Generate motion for 16 kHz audio through the runtime. The call made is
 
     ``speechact.model.runtime.generate_offline(model_dir: Path, audio: np.ndarray float32 (N,)
     16 kHz mono, *, speaker: str | None, seed: int, temperature: float) -> dict`` with
-    ``poses`` (T, 165), ``trans`` (T, 3), ``expressions`` (T, 100) at 30 fps.
+    ``poses`` (T, 165), ``trans`` (T, 3), ``expressions`` (T, 100) at 30 fps; with
+    ``idle=False`` also ``idle=False``: the model's own motion, without the runtime's idle stage.
     """
     fn = _runtime_function("generate_offline", "speechact eval --model")
+    extra = {} if idle else {"idle": False}
     return fn(
         Path(model_dir),
         np.asarray(audio, dtype=np.float32),
         speaker=speaker,
         seed=seed,
         temperature=temperature,
+        **extra,
     )
 
 
@@ -811,13 +820,15 @@ def evaluate_dataset(
     temperature: float = 0.0,
     progress: bool = True,
     reference: RealReference | None = None,
+    idle: bool = True,
 ) -> tuple[dict, dict]:
     """Generate motion for every test clip and score it against the ground truth.
 
     The motion comes from ``generate(audio, seed) -> dict`` when given, else from the model in
     ``model_dir`` through :func:`runtime_generate` (clip ``i`` is generated with ``seed + i``).
     ``reference``: the real motion for the log-kinetic FID and the wrist-acceleration ratio
-    (default: the test clips' ground truth).
+    (default: the test clips' ground truth). ``idle=False``: the model without the runtime's
+    idle stage (:func:`runtime_generate`).
     """
     from tqdm import tqdm
 
@@ -844,7 +855,7 @@ def evaluate_dataset(
 
         def generate(audio: np.ndarray, clip_seed: int) -> dict:
             return runtime_generate(
-                model_dir, audio, speaker=speaker, seed=clip_seed, temperature=temperature
+                model_dir, audio, speaker=speaker, seed=clip_seed, temperature=temperature, idle=idle
             )
 
     gt_all = Motion(
@@ -939,6 +950,7 @@ def evaluate_dataset(
             "speaker": speaker,
             "seed": seed,
             "temperature": temperature,
+            "idle": idle,
         },
         "clips": len(clips),
         "clip_s": clip_s,

@@ -88,6 +88,11 @@ def register(sub) -> None:
     ds.add_argument("--speaker", help="speaker name passed to the model")
     ds.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0 = argmax)")
     ds.add_argument(
+        "--no-idle",
+        action="store_true",
+        help="with --model: the model's own motion, without the runtime's idle stage in non-speech",
+    )
+    ds.add_argument(
         "--noise-test",
         action="store_true",
         help="with --model --audio: score the room-noise clip built from the speech instead",
@@ -222,7 +227,12 @@ def _run_generate(args, body, face):
     gt_d = load_motion_npz(Path(args.gt)) if args.gt else None
     betas = gt_d["betas"] if gt_d is not None else np.zeros(10)
     d = evaluate.runtime_generate(
-        model, audio, speaker=args.speaker, seed=args.seed, temperature=args.temperature
+        model,
+        audio,
+        speaker=args.speaker,
+        seed=args.seed,
+        temperature=args.temperature,
+        idle=not args.no_idle,
     )
     pred = evaluate.generated_motion(d, betas, f"the model in {model}")
     frames = pred.frames
@@ -243,6 +253,7 @@ def _run_generate(args, body, face):
         "gt": args.gt,
         "real": args.real,
         "noise_test": bool(args.noise_test),
+        "idle": not args.no_idle,
         "seed": args.seed,
         "temperature": args.temperature,
     }
@@ -302,6 +313,7 @@ def run(args) -> int:
             temperature=args.temperature,
             progress=not args.quiet,
             reference=_reference(args, body),
+            idle=not args.no_idle,
         )
     elif mode == "generate":
         report, plot = _run_generate(args, body, face)

@@ -358,6 +358,14 @@ def test_cli_scores_the_bundled_model_on_the_noise_clip(tmp_path):
     kinds = [p["kind"] for p in report["noise_test"]["parts"]]
     assert kinds.count("speech") == 6 and "keyboard_clicks" in kinds
     assert report["duration_s"] == pytest.approx(10.0 + 20.0, abs=0.05)
+    # --no-idle: the model's own motion, without the runtime's idle stage
+    raw_out = tmp_path / "raw.json"
+    args = ["eval", "--model", str(default_model_dir()), "--audio", str(TAKE1.with_suffix(".wav"))]
+    assert main([*args, "--noise-test", "--no-idle", "--out", str(raw_out), "--quiet"]) == 0
+    raw = json.loads(raw_out.read_text())
+    assert report["inputs"]["idle"] and not raw["inputs"]["idle"]
+    speeds = [[p["speed_m_s"] for p in r["noise_test"]["parts"]] for r in (report, raw)]
+    assert speeds[0] != speeds[1]
 
 
 def test_a_data_folder_as_real_reference_is_its_train_split(flat_data):
