@@ -17,7 +17,12 @@ Pieces, from the bottom up:
   (133 ms): translator step (retention state in/out) -> logits -> code (argmax, or seeded
   sampling in NumPy) -> causal decoder step (cache in/out) -> ``w_m`` frames of hybrid points
   -> G_P -> poses + trans; face step (cache in/out) on the same MFCC frames -> jaw (written to
-  ``poses[66:69]``) + 100 expressions. Constant work per window, whatever the stream's length.
+  ``poses[66:69]``) + 100 expressions. Beside the MFCC, on the same samples: the voice-activity
+  detector (``speechact.model.vad``: a speaking probability per frame, ``MotionFrame.speech_prob``)
+  and each frame's level (dBFS); both are ready before the frame's MFCC, so they add no latency.
+  Last, the idle stage (``speechact.model.idle``): in non-speech the body settles into an idle
+  played from real quiet motion; in speech the gestures are the model's, sized by the voice's
+  loudness and by ``expressiveness``. Constant work per window, whatever the stream's length.
 - ``generate_offline(model, samples)``: a whole clip. Features over the whole clip at once, the
   translator window by window (it is autoregressive: each window's input holds the code just
   decoded), then the decoder, G_P and the face over all windows in a few long calls (their
@@ -43,6 +48,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import threading
 import time
 from array import array
 from collections.abc import Callable
@@ -997,7 +1003,8 @@ def generate_offline(
 
         backend = _default_vad_backend() if vad is True else vad
         _check_vad_in_time(meta.features, int(backend.window_samples))
-        probs = np.clip(vad_mod.speech_probabilities(x, backend), 0.0, 1.0).astype(np.float32)
+        with _VAD_LOCK:  # one shared detector session: one clip at a time
+            probs = np.clip(vad_mod.speech_probabilities(x, backend), 0.0, 1.0).astype(np.float32)
     total = num_frames(x.shape[0])
     pad = padding_samples(x.shape[0], meta.w_m, meta.features)
     feats = mfcc_frames(np.concatenate([x, np.zeros(pad, np.float32)]) if pad else x, meta.features)
@@ -1060,6 +1067,7 @@ def generate_offline(
 
 
 _VAD_BACKENDS: list = []
+_VAD_LOCK = threading.Lock()
 
 
 def _default_vad_backend():
