@@ -19,8 +19,8 @@ overlap. The script prints how many of the chosen frames are non-speech.
 
 Processing, all offline: each take's joint rotations are low-pass filtered (zero-phase 4th-order
 Butterworth at ``LOWPASS_HZ``, on hemisphere-aligned quaternions) to remove the mocap's
-frame-to-frame jitter, which at 30 fps alone adds ~0.3 m/s to the summed speed of a standing
-body; breathing (0.2-0.4 Hz), weight shifts and gentle head motion (< 2 Hz) pass. The pelvis'
+frame-to-frame jitter (it lowers the chosen windows' summed speed by 5-10 %: most of their
+motion is real sway); breathing (0.2-0.4 Hz), weight shifts and gentle head motion pass. The pelvis'
 heading (rotation about the vertical) is removed per segment so that the idle body faces +z as
 the generated motion does. The jaw and eyes are zeroed (the face generator owns them). The
 root height is kept as a deviation from each segment's mean (breathing, knee bob); horizontal
