@@ -268,3 +268,8 @@ class Beat2Windows:
     def clips(self) -> list[dict]:
         """Whole prepared clips (for evaluation and validation)."""
         return self._clips
+
+    @property
+    def starts(self) -> list[tuple[int, int]]:
+        """(clip index into ``clips``, start frame) of item i, for every item (a copy)."""
+        return list(self._index)
