@@ -47,7 +47,7 @@ from speechact.retarget_robot.dynamixel_table import (
     Register,
 )
 from speechact.sim.faults import FaultSchedule
-from speechact.sim.pty_chain import PtyChain
+from speechact.sim.pty_chain import PtyChain, chain_for_bus
 
 _PH = Protocol2PacketHandler()  # only its CRC and byte-stuffing routines are used
 
@@ -402,20 +402,7 @@ class DxlChain(PtyChain):
             out.append(self._status(s, data, err))
         return out
 
-    # ----- inspection (tests, preview, mock-bus status)
-    def positions_rad(self) -> dict[int, float]:
-        with self._lock:
-            return {sid: s.model.ticks_to_rad(round(s.position_ticks)) for sid, s in self.servos.items()}
-
-    def goals_rad(self) -> dict[int, float]:
-        with self._lock:
-            return {sid: s.model.ticks_to_rad(s.get("goal_position")) for sid, s in self.servos.items()}
-
 
 def chain_for_robot(robot, bus_name: str | None = None, **kw) -> DxlChain:
     """A ``DxlChain`` with the servos (ids, models) of a robot description's Dynamixel bus."""
-    buses = [b for b in robot.buses if b.kind == "dynamixel" and (bus_name is None or b.name == bus_name)]
-    if not buses:
-        raise ValueError(f"robot {robot.name!r} has no Dynamixel bus{f' {bus_name!r}' if bus_name else ''}")
-    joints = robot.joints_on(buses[0].name)
-    return DxlChain({j.id: j.model.name for j in joints}, **kw)
+    return chain_for_bus(DxlChain, "dynamixel", robot, bus_name, **kw)

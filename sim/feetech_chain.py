@@ -44,7 +44,7 @@ from speechact.retarget_robot.feetech_table import (
     encode_sign_magnitude,
 )
 from speechact.sim.faults import FaultSchedule
-from speechact.sim.pty_chain import PtyChain
+from speechact.sim.pty_chain import PtyChain, chain_for_bus
 
 INST_PING, INST_READ, INST_WRITE, INST_SYNC_READ, INST_SYNC_WRITE = 0x01, 0x02, 0x03, 0x82, 0x83
 BROADCAST = 0xFE
@@ -327,21 +327,7 @@ class FeetechChain(PtyChain):
                 out.append(self._status(s, data))
         return out
 
-    # ----- inspection (tests, preview, mock-bus status)
-    def positions_rad(self) -> dict[int, float]:
-        """Present positions in the host's frame (after the homing offset)."""
-        with self._lock:
-            return {sid: s.model.ticks_to_rad(round(s.position_ticks)) for sid, s in self.servos.items()}
-
-    def goals_rad(self) -> dict[int, float]:
-        with self._lock:
-            return {sid: s.model.ticks_to_rad(s.get("goal_position")) for sid, s in self.servos.items()}
-
 
 def chain_for_robot(robot, bus_name: str | None = None, **kw) -> FeetechChain:
     """A ``FeetechChain`` with the servos (ids, models) of a robot description's Feetech bus."""
-    buses = [b for b in robot.buses if b.kind == "feetech" and (bus_name is None or b.name == bus_name)]
-    if not buses:
-        raise ValueError(f"robot {robot.name!r} has no Feetech bus{f' {bus_name!r}' if bus_name else ''}")
-    joints = robot.joints_on(buses[0].name)
-    return FeetechChain({j.id: j.model.name for j in joints}, **kw)
+    return chain_for_bus(FeetechChain, "feetech", robot, bus_name, **kw)

@@ -231,9 +231,27 @@ class PtyChain:
         with self._lock:
             return {sid: s.torque_on for sid, s in self.servos.items()}
 
+    def positions_rad(self) -> dict[int, float]:
+        """Present positions as the host reads them (rad), from each servo's ``position_ticks``."""
+        with self._lock:
+            return {sid: s.model.ticks_to_rad(round(s.position_ticks)) for sid, s in self.servos.items()}
+
+    def goals_rad(self) -> dict[int, float]:
+        with self._lock:
+            return {sid: s.model.ticks_to_rad(s.get("goal_position")) for sid, s in self.servos.items()}
+
     def register(self, servo_id: int, name: str) -> int:
         with self._lock:
             return self.servos[servo_id].get(name)
 
     def elapsed_s(self) -> float:
         return self._clock() - self._t0
+
+
+def chain_for_bus(cls, kind: str, robot, bus_name: str | None = None, **kw):
+    """A ``cls`` chain with the servos (ids, models) of a robot description's bus of ``kind``."""
+    buses = [b for b in robot.buses if b.kind == kind and (bus_name is None or b.name == bus_name)]
+    if not buses:
+        which = f" {bus_name!r}" if bus_name else ""
+        raise ValueError(f"robot {robot.name!r} has no {kind} bus{which}")
+    return cls({j.id: j.model.name for j in robot.joints_on(buses[0].name)}, **kw)

@@ -25,8 +25,6 @@
 from __future__ import annotations
 
 import math
-import select
-import termios
 import threading
 import time
 from collections.abc import Sequence
@@ -52,6 +50,14 @@ from speechact.driver.bus.base import (
     ReconnectTimer,
     ServoError,
 )
+from speechact.driver.bus.serial_port import (
+    IO_ERRORS,
+    PROBE_SPACING_S,
+    LatencyTimer,
+    close_port,
+    open_port,
+    torque_off_rounds,
+)
 from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
 from speechact.retarget_robot.description import BusConfig, JointConfig
 from speechact.retarget_robot.dynamixel_table import (
@@ -64,37 +70,15 @@ from speechact.retarget_robot.dynamixel_table import (
     rad_s_to_profile_velocity,
 )
 
-IO_ERRORS = (OSError, termios.error)  # pyserial's SerialException is an OSError
 ADDR = {name: r.address for name, r in BY_NAME.items()}
 POSITION_MODE = 3
 PROFILE_MARGIN = 1.25  # the servo's own profile is a backstop above the filter's limits
-TORQUE_OFF_ROUNDS = 3  # broadcast + per-id torque-off rounds at shutdown
-PROBE_SPACING_S = 0.05  # at most one silent servo is pinged this often: a ping that times out costs
-# a whole status timeout, and fourteen silent servos must not eat the control rate
 REBOOT_SETTLE_S = 0.1
 
 
-class LatencyPort(PortHandler):
-    """dynamixel-sdk's ``PortHandler`` with the adapter's latency timer as a parameter.
-
-    The SDK assumes the FTDI default of 16 ms in its status-packet timeout; with the adapter set
-    to 1 ms (or on a pseudo-terminal) a smaller value makes a missing servo cost milliseconds
-    instead of ~35 ms. Reads wait briefly for data instead of spinning.
-    """
-
-    def __init__(self, port_name: str, latency_timer_ms: float) -> None:
-        super().__init__(port_name)
-        self.latency_timer_ms = float(latency_timer_ms)
-
-    def setPacketTimeout(self, packet_length):  # noqa: N802 - SDK method name
-        self.packet_start_time = self.getCurrentTime()
-        self.packet_timeout = self.tx_time_per_byte * packet_length + self.latency_timer_ms * 2.0 + 2.0
-
-    def readPort(self, length):  # noqa: N802 - SDK method name
-        data = self.ser.read(length)
-        if not data:
-            select.select([self.ser.fileno()], [], [], 0.0002)
-        return data
+class LatencyPort(LatencyTimer, PortHandler):
+    """dynamixel-sdk's ``PortHandler`` with the adapter's latency timer as a parameter
+    (``serial_port.LatencyTimer``): a missing servo costs milliseconds, not ~35 ms."""
 
 
 @dataclass
@@ -189,13 +173,7 @@ class DynamixelBus(Bus):
 
     # ----------------------------------------------------------------- connection
     def _connect(self) -> None:
-        port = LatencyPort(self.port_name, self.latency_timer_ms)
-        try:
-            if not port.openPort() or not port.setBaudRate(self.baud):
-                raise BusDisconnected(f"{self.port_name}: cannot open at {self.baud} baud")
-        except IO_ERRORS as e:
-            raise BusDisconnected(f"{self.port_name}: cannot open ({e})") from None
-        self._port = port
+        self._port = open_port(LatencyPort(self.port_name, self.latency_timer_ms), self.baud)
         self._connected = True
         self._sync_ids = ()
         self._gsr = None
@@ -203,12 +181,7 @@ class DynamixelBus(Bus):
     def _drop_port(self) -> None:
         port, self._port = self._port, None
         self._connected = False
-        if port is not None:
-            try:
-                if port.ser is not None:
-                    port.closePort()
-            except IO_ERRORS:
-                pass
+        close_port(port)
 
     def _lost(self, e: BaseException) -> None:
         """The port failed mid-transaction: report once, close it, retry in ``poll``."""
@@ -507,28 +480,29 @@ class DynamixelBus(Bus):
 
         Each round is a broadcast write (no status packet: it reaches every servo that still
         listens, even one whose replies are lost) and then a write to each unconfirmed servo by
-        id, whose status packet is the confirmation. Rounds repeat up to ``TORQUE_OFF_ROUNDS``.
-        A servo in a hardware-error state has torque off already; it confirms like the others.
+        id, whose status packet is the confirmation (``serial_port.torque_off_rounds``). A servo
+        in a hardware-error state has torque off already; it confirms like the others. If the
+        port fails midway, every servo counts as unconfirmed.
         """
-        unconfirmed = list(self._servos.values())
+        servos = list(self._servos.values())
         if not self._reopen_for_torque_off():
-            return tuple(s.name for s in unconfirmed)
+            return tuple(s.name for s in servos)
         addr = ADDR["torque_enable"]
+
+        def broadcast() -> None:
+            self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, addr, 0)
+            self.torque_off_sent = True
+
+        def confirm(s: _Servo) -> bool:
+            result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, 0)
+            return result == COMM_SUCCESS and not error & 0x7F
+
+        left = servos
         try:
-            for _ in range(TORQUE_OFF_ROUNDS):
-                self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, addr, 0)
-                self.torque_off_sent = True
-                left = []
-                for s in unconfirmed:
-                    result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, 0)
-                    if result != COMM_SUCCESS or error & 0x7F:
-                        left.append(s)
-                unconfirmed = left
-                if not unconfirmed:
-                    break
+            left = torque_off_rounds(servos, broadcast, confirm)
         except IO_ERRORS as e:
             self._lost(e)
-        return tuple(s.name for s in unconfirmed)
+        return tuple(s.name for s in left)
 
     def poll(self, now_s: float) -> list[str]:
         """Reconnect, probe silent servos, reboot and re-enable faulted ones (never blocks long).
@@ -666,13 +640,8 @@ class DynamixelBus(Bus):
 
 def scan(port: str, baud: int = 1_000_000, *, latency_timer_ms: float = 16.0) -> list[ScanResult]:
     """Broadcast-ping a Dynamixel port; return each servo's id, model and present position."""
-    p = LatencyPort(port, latency_timer_ms)
     ph = PacketHandler(2.0)
-    try:
-        if not p.openPort() or not p.setBaudRate(baud):
-            raise BusDisconnected(f"{port}: cannot open at {baud} baud")
-    except IO_ERRORS as e:
-        raise BusDisconnected(f"{port}: cannot open ({e})") from None
+    p = open_port(LatencyPort(port, latency_timer_ms), baud)
     try:
         found, result = ph.broadcastPing(p)
         if result not in (COMM_SUCCESS, COMM_RX_TIMEOUT):
@@ -700,7 +669,4 @@ def scan(port: str, baud: int = 1_000_000, *, latency_timer_ms: float = 16.0) ->
             )
         return out
     finally:
-        try:
-            p.closePort()
-        except IO_ERRORS:
-            pass
+        close_port(p)

@@ -524,13 +524,7 @@ class FeetechBus(Bus):
         id, whose status packet is the confirmation (its error bits do not matter here).
         """
         servos = list(self._servos.values())
-        if not self._connected and not self._closed:
-            try:  # the port may be back (a replugged adapter): one try, no waiting
-                self._connect()
-            except BusDisconnected:
-                pass
-        self.torque_off_sent = False
-        if not self._connected:
+        if not self._reopen_for_torque_off():
             return tuple(s.name for s in servos)
         addr = self._addr["torque_enable"]
 
