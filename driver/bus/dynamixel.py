@@ -24,8 +24,6 @@
 
 from __future__ import annotations
 
-import math
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -42,22 +40,13 @@ from dynamixel_sdk import (
 )
 
 from speechact.driver.bus.base import (
-    Bus,
-    BusDisconnected,
     BusError,
     BusTimeout,
     CorruptReply,
-    ReconnectTimer,
     ServoError,
 )
-from speechact.driver.bus.serial_port import (
-    IO_ERRORS,
-    PROBE_SPACING_S,
-    LatencyTimer,
-    close_port,
-    open_port,
-    torque_off_rounds,
-)
+from speechact.driver.bus.serial_bus import SerialServo, SerialServoBus
+from speechact.driver.bus.serial_port import IO_ERRORS, LatencyTimer, close_port, open_port
 from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
 from speechact.retarget_robot.description import BusConfig, JointConfig
 from speechact.retarget_robot.dynamixel_table import (
@@ -82,24 +71,8 @@ class LatencyPort(LatencyTimer, PortHandler):
 
 
 @dataclass
-class _Servo:
-    joint: JointConfig
-    model: DynamixelModel
-    min_tick: int
-    max_tick: int
-    state: str = "ok"  # ok | silent | error | rebooting
-    hw_bits: int = 0
-    next_probe_s: float = 0.0
-    reboot_at_s: float = 0.0
-    last_goal_ticks: int | None = None
-
-    @property
-    def id(self) -> int:
-        return self.joint.id
-
-    @property
-    def name(self) -> str:
-        return self.joint.name
+class _Servo(SerialServo):
+    reboot_at_s: float = 0.0  # states: those of SerialServo, and "rebooting"
 
 
 @dataclass(frozen=True)
@@ -114,85 +87,18 @@ class ScanResult:
     hardware_error: list[str]
 
 
-class DynamixelBus(Bus):
-    """The joints of one Dynamixel bus. ``port``/``baud`` override the description's."""
+class DynamixelBus(SerialServoBus):
+    """The joints of one Dynamixel bus. ``port``/``baud`` override the description's; the other
+    options are ``SerialServoBus``'s (latency timer, retries, probe and reconnect timing)."""
 
     kind = "dynamixel"
+    port_cls = LatencyPort
+    servo_cls = _Servo
+    comm_rx_corrupt = COMM_RX_CORRUPT
 
-    def __init__(
-        self,
-        cfg: BusConfig,
-        joints: Sequence[JointConfig],
-        *,
-        port: str | None = None,
-        baud: int | None = None,
-        latency_timer_ms: float | None = None,
-        retries: int = 2,
-        late_ms: float | None = None,
-        probe_interval_s: float = 0.5,
-        reconnect_interval_s: float = 0.25,
-        reconnect_timeout_s: float = 5.0,
-        clock=time.monotonic,
-    ) -> None:
-        super().__init__()
-        if cfg.kind != "dynamixel":
-            raise ValueError(f"bus {cfg.name!r} is {cfg.kind}, not dynamixel")
-        self.cfg = cfg
-        self.port_name = port or cfg.port
-        if not self.port_name:
-            raise ValueError(f"bus {cfg.name!r}: no port (set 'port' in the YAML or --bus dynamixel:PORT)")
-        self.baud = int(baud or cfg.baud)
-        self.latency_timer_ms = float(
-            latency_timer_ms if latency_timer_ms is not None else cfg.latency_timer_ms
-        )
-        self.retries = max(1, int(retries))
-        # A status arriving this long after the previous one counts as late (it still counts).
-        self.late_s = (late_ms if late_ms is not None else self.latency_timer_ms + 5.0) / 1000.0
-        self.probe_interval_s = probe_interval_s
-        self._clock = clock
-        self._reconnect = ReconnectTimer(reconnect_interval_s, reconnect_timeout_s, clock)
-        self._servos: dict[str, _Servo] = {}
-        for j in joints:
-            m = j.model
-            assert isinstance(m, DynamixelModel)
-            lo = max(m.min_tick, math.ceil(m.centre_tick + j.min_rad / m.rad_per_tick - 1e-9))
-            hi = min(m.max_tick, math.floor(m.centre_tick + j.max_rad / m.rad_per_tick + 1e-9))
-            self._servos[j.name] = _Servo(j, m, lo, hi)
-        self.joint_names = tuple(self._servos)
-        self.servo_ids = tuple(x.id for x in self._servos.values())
-        self._lock = threading.RLock()
+    def __init__(self, cfg: BusConfig, joints: Sequence[JointConfig], **options) -> None:
+        super().__init__(cfg, joints, **options)
         self._ph = PacketHandler(2.0)
-        self._port: LatencyPort | None = None
-        self._connected = False
-        self._torque_wanted = False
-        self._closed = False
-        self._sync_ids: tuple[int, ...] = ()
-        self._gsr: GroupSyncRead | None = None
-        self._next_probe_any_s = 0.0
-        self.stats = {"sync_writes": 0, "sync_reads": 0, "fallback_reads": 0, "retries": 0}
-
-    # ----------------------------------------------------------------- connection
-    def _connect(self) -> None:
-        self._port = open_port(LatencyPort(self.port_name, self.latency_timer_ms), self.baud)
-        self._connected = True
-        self._sync_ids = ()
-        self._gsr = None
-
-    def _drop_port(self) -> None:
-        port, self._port = self._port, None
-        self._connected = False
-        close_port(port)
-
-    def _lost(self, e: BaseException) -> None:
-        """The port failed mid-transaction: report once, close it, retry in ``poll``."""
-        if self._connected:
-            self.log.fault(BusDisconnected(f"{self.port_name}: port lost ({type(e).__name__}: {e})"))
-            self._reconnect.lost()
-        self._drop_port()
-
-    @property
-    def connected(self) -> bool:
-        return self._connected
 
     def open(self) -> None:
         """Connect, ping and configure every servo; raises if any servo is missing or faulty."""
@@ -236,11 +142,6 @@ class DynamixelBus(Bus):
             except BaseException:
                 self._drop_port()
                 raise
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-            self._drop_port()
 
     # ----------------------------------------------------------------- low level
     def _check_status(self, s: _Servo, error: int, what: str) -> None:
@@ -287,19 +188,6 @@ class DynamixelBus(Bus):
         if signed and v >= 1 << (8 * size - 1):
             v -= 1 << (8 * size)
         return int(v)
-
-    def _ping(self, s: _Servo, tries: int) -> int | None:
-        for _ in range(tries):
-            number, result, _err = self._ph.ping(self._port, s.id)
-            if result == COMM_SUCCESS:
-                return int(number)
-            if result == COMM_RX_CORRUPT:
-                self.log.fault(
-                    CorruptReply(
-                        f"joint {s.name!r} id {s.id}: corrupt ping reply", joint=s.name, servo_id=s.id
-                    )
-                )
-        return None
 
     def _note_alert(self, s: _Servo) -> None:
         """A status packet carried the hardware-alert bit: read and report the error bits once."""
@@ -374,16 +262,6 @@ class DynamixelBus(Bus):
         return s.model.ticks_to_rad(ticks)
 
     # ----------------------------------------------------------------- contract
-    def read_positions(self) -> dict[str, float]:
-        with self._lock:
-            if not self._connected:
-                return {}
-            try:
-                return self._read_positions()
-            except IO_ERRORS as e:
-                self._lost(e)
-                return {}
-
     def _read_positions(self) -> dict[str, float]:
         usable = [s for s in self._servos.values() if s.state in ("ok", "error")]
         if not usable:
@@ -456,78 +334,14 @@ class DynamixelBus(Bus):
             except IO_ERRORS as e:
                 self._lost(e)
 
-    def set_torque(self, enabled: bool) -> None:
-        with self._lock:
-            self._torque_wanted = bool(enabled)
-            if not enabled:
-                self.torque_off_unconfirmed = self._torque_off_everywhere()
-                return
-            if not self._connected:
-                return
-            for s in self._servos.values():
-                if s.state != "ok":
-                    continue
-                try:
-                    self._enable(s)
-                except IO_ERRORS as e:
-                    self._lost(e)
-                    return
-                except BusError as e:
-                    self.log.fault(e)
+    def _torque_off_broadcast(self) -> None:
+        self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, ADDR["torque_enable"], 0)
 
-    def _torque_off_everywhere(self) -> tuple[str, ...]:
-        """Torque Enable = 0 to every servo, whatever state it is in; returns who never confirmed.
-
-        Each round is a broadcast write (no status packet: it reaches every servo that still
-        listens, even one whose replies are lost) and then a write to each unconfirmed servo by
-        id, whose status packet is the confirmation (``serial_port.torque_off_rounds``). A servo
-        in a hardware-error state has torque off already; it confirms like the others. If the
-        port fails midway, every servo counts as unconfirmed.
-        """
-        servos = list(self._servos.values())
-        if not self._reopen_for_torque_off():
-            return tuple(s.name for s in servos)
-        addr = ADDR["torque_enable"]
-
-        def broadcast() -> None:
-            self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, addr, 0)
-            self.torque_off_sent = True
-
-        def confirm(s: _Servo) -> bool:
-            result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, 0)
-            return result == COMM_SUCCESS and not error & 0x7F
-
-        left = servos
-        try:
-            left = torque_off_rounds(servos, broadcast, confirm)
-        except IO_ERRORS as e:
-            self._lost(e)
-        return tuple(s.name for s in left)
-
-    def poll(self, now_s: float) -> list[str]:
-        """Reconnect, probe silent servos, reboot and re-enable faulted ones (never blocks long).
-
-        Returns the joints that came back *not* where the last command left them (re-enabled
-        after a reboot or a reconnect, or deaf while silent): the controller restarts their
-        commands from their present positions.
-        """
-        with self._lock:
-            if not self._connected:
-                return self._try_reconnect(now_s)
-            back = []
-            if now_s < self._next_probe_any_s:
-                return back
-            due = [s for s in self._servos.values() if s.state != "ok" and now_s >= s.next_probe_s]
-            if not due:
-                return back
-            s = min(due, key=lambda s: s.next_probe_s)  # the longest waiting; the others later
-            self._next_probe_any_s = now_s + PROBE_SPACING_S
-            try:
-                if self._probe(s, now_s):
-                    back.append(s.name)
-            except IO_ERRORS as e:
-                self._lost(e)
-            return back
+    def _torque_off_confirm(self, s: _Servo) -> bool:
+        """A status packet without an error number confirms (a servo in a hardware-error
+        state has torque off already; it confirms like the others)."""
+        result, error = self._ph.write1ByteTxRx(self._port, s.id, ADDR["torque_enable"], 0)
+        return result == COMM_SUCCESS and not error & 0x7F
 
     def _probe(self, s: _Servo, now_s: float) -> bool:
         s.next_probe_s = now_s + self.probe_interval_s
@@ -571,53 +385,6 @@ class DynamixelBus(Bus):
             return False
         goal = self._read(s, ADDR["goal_position"], 4, "read goal position", signed=True, tries=1)
         return abs(goal - s.last_goal_ticks) <= 2
-
-    def _try_reconnect(self, now_s: float) -> list[str]:
-        if not self._reconnect.due(now_s, f"{self.port_name}: port gone"):
-            return []
-        self.log.info(
-            "reconnect_attempt",
-            None,
-            f"{self.port_name}: reconnecting (attempt {self._reconnect.attempts}, port gone "
-            f"{self._reconnect.gone_s(now_s):.1f} s of {self._reconnect.timeout_s:.1f} s allowed)",
-        )
-        try:
-            self._connect()
-        except BusDisconnected:
-            return []
-        back = []
-        try:
-            for s in self._servos.values():
-                if self._ping(s, 1) is None:
-                    s.state = "silent"
-                    s.next_probe_s = now_s + self.probe_interval_s
-                    continue
-                try:
-                    self._configure(s, eeprom=False)
-                    s.state = "error" if s.hw_bits else "ok"
-                    if s.hw_bits:
-                        continue
-                    if self._torque_wanted:
-                        self._enable(s)
-                    s.state = "ok"
-                    back.append(s.name)
-                except BusError as e:
-                    self.log.fault(e)
-        except IO_ERRORS as e:
-            self._lost(e)
-            return []
-        if not back:
-            self._drop_port()
-            return []
-        self._reconnect.back()
-        self.log.recovered("reconnect", None, f"{self.port_name}: reconnected; {len(back)} servos back")
-        return back
-
-    def link_state(self, now_s: float) -> str | None:
-        if self._connected or self._closed:
-            return None
-        r = self._reconnect
-        return f"port lost {r.gone_s(now_s):.1f}s, reconnecting (try {r.attempts})"
 
     def health(self) -> dict[str, str]:
         with self._lock:

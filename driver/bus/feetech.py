@@ -25,9 +25,6 @@
 
 from __future__ import annotations
 
-import math
-import threading
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -45,22 +42,13 @@ from scservo_sdk import (
 )
 
 from speechact.driver.bus.base import (
-    Bus,
-    BusDisconnected,
     BusError,
     BusTimeout,
     CorruptReply,
-    ReconnectTimer,
     ServoError,
 )
-from speechact.driver.bus.serial_port import (
-    IO_ERRORS,
-    PROBE_SPACING_S,
-    LatencyTimer,
-    close_port,
-    open_port,
-    torque_off_rounds,
-)
+from speechact.driver.bus.serial_bus import SerialServo, SerialServoBus
+from speechact.driver.bus.serial_port import IO_ERRORS, LatencyTimer, close_port, open_port
 from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
 from speechact.retarget_robot.description import BusConfig, JointConfig
 from speechact.retarget_robot.feetech_table import (
@@ -92,26 +80,6 @@ class FeetechPort(LatencyTimer, PortHandler):
         self.ser.flush()
 
 
-@dataclass
-class _Servo:
-    joint: JointConfig
-    model: FeetechModel
-    min_tick: int
-    max_tick: int
-    state: str = "ok"  # ok | silent | error
-    status_bits: int = 0
-    next_probe_s: float = 0.0
-    last_goal_ticks: int | None = None
-
-    @property
-    def id(self) -> int:
-        return self.joint.id
-
-    @property
-    def name(self) -> str:
-        return self.joint.name
-
-
 @dataclass(frozen=True)
 class ScanResult:
     """One servo found by ``scan``."""
@@ -132,96 +100,25 @@ def _series_of(joints: Sequence[JointConfig]):
     return SERIES["scs" if "scs" in names else "sts"]
 
 
-class FeetechBus(Bus):
-    """The joints of one Feetech bus. ``port``/``baud`` override the description's."""
+class FeetechBus(SerialServoBus):
+    """The joints of one Feetech bus. ``port``/``baud`` override the description's; the other
+    options are ``SerialServoBus``'s (latency timer, retries, probe and reconnect timing)."""
 
     kind = "feetech"
+    port_cls = FeetechPort
+    comm_rx_corrupt = COMM_RX_CORRUPT
 
-    def __init__(
-        self,
-        cfg: BusConfig,
-        joints: Sequence[JointConfig],
-        *,
-        port: str | None = None,
-        baud: int | None = None,
-        latency_timer_ms: float | None = None,
-        retries: int = 2,
-        late_ms: float | None = None,
-        probe_interval_s: float = 0.5,
-        reconnect_interval_s: float = 0.25,
-        reconnect_timeout_s: float = 5.0,
-        clock=time.monotonic,
-    ) -> None:
-        super().__init__()
-        if cfg.kind != "feetech":
-            raise ValueError(f"bus {cfg.name!r} is {cfg.kind}, not feetech")
-        self.cfg = cfg
-        self.port_name = port or cfg.port
-        if not self.port_name:
-            raise ValueError(f"bus {cfg.name!r}: no port (set 'port' in the YAML or --bus feetech:PORT)")
-        self.baud = int(baud or cfg.baud)
-        self.latency_timer_ms = float(
-            latency_timer_ms if latency_timer_ms is not None else cfg.latency_timer_ms
-        )
-        self.retries = max(1, int(retries))
-        self.late_s = (late_ms if late_ms is not None else self.latency_timer_ms + 5.0) / 1000.0
-        self.probe_interval_s = probe_interval_s
-        self._clock = clock
-        self._reconnect = ReconnectTimer(reconnect_interval_s, reconnect_timeout_s, clock)
+    def __init__(self, cfg: BusConfig, joints: Sequence[JointConfig], **options) -> None:
         self.series = _series_of(joints)
-        regs = self.series.by_name
-        self._addr = {n: r.address for n, r in regs.items()}
+        super().__init__(cfg, joints, **options)
+        self._addr = {n: r.address for n, r in self.series.by_name.items()}
         self._sign = self.series.sign_bits
-        self._servos: dict[str, _Servo] = {}
-        for j in joints:
-            m = j.model
-            if not isinstance(m, FeetechModel):
-                raise ValueError(f"joint {j.name!r}: {m.name} is not a Feetech model")
-            lo = max(m.min_tick, math.ceil(m.centre_tick + j.min_rad / m.rad_per_tick - 1e-9))
-            hi = min(m.max_tick, math.floor(m.centre_tick + j.max_rad / m.rad_per_tick + 1e-9))
-            self._servos[j.name] = _Servo(j, m, lo, hi)
-        self.joint_names = tuple(self._servos)
-        self.servo_ids = tuple(s.id for s in self._servos.values())
-        self._lock = threading.RLock()
         self._ph = PacketHandler(self.series.protocol_end)
-        self._port: FeetechPort | None = None
-        self._connected = False
-        self._torque_wanted = False
-        self._closed = False
-        self._sync_ids: tuple[int, ...] = ()
-        self._gsr: GroupSyncRead | None = None
-        self._next_probe_any_s = 0.0
-        self.stats = {
-            "sync_writes": 0,
-            "sync_reads": 0,
-            "fallback_reads": 0,
-            "retries": 0,
-            "eeprom_writes": 0,
-        }
+        self.stats["eeprom_writes"] = 0
 
-    # ----------------------------------------------------------------- connection
     def _connect(self) -> None:
         PacketHandler(self.series.protocol_end)  # the SDK's byte order is process-wide
-        self._port = open_port(FeetechPort(self.port_name, self.latency_timer_ms), self.baud)
-        self._connected = True
-        self._sync_ids = ()
-        self._gsr = None
-
-    def _drop_port(self) -> None:
-        port, self._port = self._port, None
-        self._connected = False
-        close_port(port)
-
-    def _lost(self, e: BaseException) -> None:
-        """The port failed mid-transaction: report once, close it, retry in ``poll``."""
-        if self._connected:
-            self.log.fault(BusDisconnected(f"{self.port_name}: port lost ({type(e).__name__}: {e})"))
-            self._reconnect.lost()
-        self._drop_port()
-
-    @property
-    def connected(self) -> bool:
-        return self._connected
+        super()._connect()
 
     def open(self) -> None:
         """Connect, ping and configure every servo; raises if any servo is missing or faulty."""
@@ -233,12 +130,12 @@ class FeetechBus(Bus):
                 self._check_models()
                 for s in self._servos.values():
                     self._configure(s, eeprom=True)
-                    if s.status_bits:
-                        names = status_names(s.status_bits)
+                    if s.hw_bits:
+                        names = status_names(s.hw_bits)
                         raise ServoError(
-                            f"joint {s.name!r} id {s.id}: status {names} ({s.status_bits:#04x}) at start; "
+                            f"joint {s.name!r} id {s.id}: status {names} ({s.hw_bits:#04x}) at start; "
                             "clear the cause (power supply, load, temperature) and start again",
-                            bits=s.status_bits,
+                            bits=s.hw_bits,
                             names=names,
                             joint=s.name,
                             servo_id=s.id,
@@ -268,13 +165,8 @@ class FeetechBus(Bus):
                 f"ids and baud (try `speechact bus scan --bus feetech:{self.port_name}@{self.baud}`)"
             )
 
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-            self._drop_port()
-
     # ----------------------------------------------------------------- low level
-    def _txrx(self, s: _Servo, what: str, fn, *args, tries: int | None = None):
+    def _txrx(self, s: SerialServo, what: str, fn, *args, tries: int | None = None):
         """One SDK transaction with bounded retries; typed errors on failure. A status packet with
         error bits still carries the answer: the bits are reported (``_note_error``)."""
         last = None
@@ -298,35 +190,19 @@ class FeetechBus(Bus):
             )
         raise BusTimeout(f"joint {s.name!r} id {s.id}: {what}: no reply", joint=s.name, servo_id=s.id)
 
-    def _read(self, s: _Servo, name: str, *, tries: int | None = None) -> int:
+    def _read(self, s: SerialServo, name: str, *, tries: int | None = None) -> int:
         size = self.series.by_name[name].size
         fn = self._ph.read1ByteTxRx if size == 1 else self._ph.read2ByteTxRx
         raw = self._txrx(s, f"read {name}", fn, self._addr[name], tries=tries)
         return decode_sign_magnitude(raw, self._sign.get(name))
 
-    def _write(self, s: _Servo, name: str, value: int) -> None:
+    def _write(self, s: SerialServo, name: str, value: int) -> None:
         size = self.series.by_name[name].size
         raw = encode_sign_magnitude(value, self._sign.get(name))
         fn = self._ph.write1ByteTxRx if size == 1 else self._ph.write2ByteTxRx
         self._txrx(s, f"write {name}", fn, self._addr[name], raw & (0xFF if size == 1 else 0xFFFF))
 
-    def _ping(self, s: _Servo, tries: int) -> int | None:
-        for _ in range(tries):
-            try:
-                number, result, _err = self._ph.ping(self._port, s.id)
-            except IndexError:  # a model-number reply shorter than two bytes
-                number, result = 0, COMM_RX_CORRUPT
-            if result == COMM_SUCCESS:
-                return int(number)
-            if result == COMM_RX_CORRUPT:
-                self.log.fault(
-                    CorruptReply(
-                        f"joint {s.name!r} id {s.id}: corrupt ping reply", joint=s.name, servo_id=s.id
-                    )
-                )
-        return None
-
-    def _note_error(self, s: _Servo, error: int) -> None:
+    def _note_error(self, s: SerialServo, error: int) -> None:
         """A status packet carried error bits: read the Status register and report it once."""
         if s.state == "error":
             return
@@ -336,22 +212,22 @@ class FeetechBus(Bus):
             bits = self._read(s, "status", tries=1)
         except BusError:
             bits = 0
-        s.status_bits = bits or error
-        names = status_names(s.status_bits)
+        s.hw_bits = bits or error
+        names = status_names(s.hw_bits)
         self.log.fault(
             ServoError(
-                f"joint {s.name!r} id {s.id}: status {names} ({s.status_bits:#04x}); torque may be unloaded",
-                bits=s.status_bits,
+                f"joint {s.name!r} id {s.id}: status {names} ({s.hw_bits:#04x}); torque may be unloaded",
+                bits=s.hw_bits,
                 names=names,
                 joint=s.name,
                 servo_id=s.id,
             )
         )
 
-    def _configure(self, s: _Servo, *, eeprom: bool) -> None:
+    def _configure(self, s: SerialServo, *, eeprom: bool) -> None:
         """Torque off, then the registers this driver relies on (EEPROM only when different)."""
         self._write(s, "torque_enable", 0)
-        s.status_bits = self._read(s, "status")
+        s.hw_bits = self._read(s, "status")
         if eeprom:
             self._configure_eeprom(s)
         if self.series.has_acceleration:
@@ -363,7 +239,7 @@ class FeetechBus(Bus):
             self._write(s, "goal_speed", rad_s_to_goal_speed(j.max_velocity_rad_s * PROFILE_MARGIN, rpt))
             self._write(s, "goal_time", 0)
 
-    def _eeprom_wanted(self, s: _Servo) -> dict[str, int]:
+    def _eeprom_wanted(self, s: SerialServo) -> dict[str, int]:
         want = {"return_delay_time": 0, "min_angle_limit": s.min_tick, "max_angle_limit": s.max_tick}
         if "operating_mode" in self._addr:
             want["operating_mode"] = POSITION_MODE
@@ -371,7 +247,7 @@ class FeetechBus(Bus):
             want["homing_offset"] = s.joint.homing_offset_ticks
         return want
 
-    def _configure_eeprom(self, s: _Servo) -> None:
+    def _configure_eeprom(self, s: SerialServo) -> None:
         """Write the EEPROM values that differ, with the Lock register opened around them, and
         check them by reading back (a servo that kept its lock would silently keep the old ones)."""
         want = self._eeprom_wanted(s)
@@ -397,7 +273,7 @@ class FeetechBus(Bus):
                 servo_id=s.id,
             )
 
-    def _enable(self, s: _Servo) -> float:
+    def _enable(self, s: SerialServo) -> float:
         """Goal = present position, then torque on; returns the present position (rad)."""
         ticks = self._read(s, "present_position")
         goal = min(max(ticks, s.min_tick), s.max_tick)
@@ -407,17 +283,7 @@ class FeetechBus(Bus):
         return s.model.ticks_to_rad(ticks)
 
     # ----------------------------------------------------------------- contract
-    def read_positions(self) -> dict[str, float]:
-        with self._lock:
-            if not self._connected:
-                return {}
-            try:
-                return self._read_positions()
-            except IO_ERRORS as e:
-                self._lost(e)
-                return {}
-
-    def _decode_position(self, s: _Servo, data) -> float:
+    def _decode_position(self, s: SerialServo, data) -> float:
         raw = SCS_MAKEWORD(data[0], data[1])  # in the SDK's current byte order
         return s.model.ticks_to_rad(decode_sign_magnitude(raw, self._sign.get("present_position")))
 
@@ -434,7 +300,7 @@ class FeetechBus(Bus):
             self._sync_ids = ids
         out: dict[str, float] = {}
         self.stats["sync_reads"] += 1
-        rest: list[_Servo] = usable
+        rest: list[SerialServo] = usable
         if self._gsr.txPacket() == COMM_SUCCESS:
             rest = []
             t_prev = self._clock()
@@ -497,75 +363,14 @@ class FeetechBus(Bus):
             except IO_ERRORS as e:
                 self._lost(e)
 
-    def set_torque(self, enabled: bool) -> None:
-        with self._lock:
-            self._torque_wanted = bool(enabled)
-            if not enabled:
-                self.torque_off_unconfirmed = self._torque_off_everywhere()
-                return
-            if not self._connected:
-                return
-            for s in self._servos.values():
-                if s.state != "ok":
-                    continue
-                try:
-                    self._enable(s)
-                except IO_ERRORS as e:
-                    self._lost(e)
-                    return
-                except BusError as e:
-                    self.log.fault(e)
+    def _torque_off_broadcast(self) -> None:
+        self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, self._addr["torque_enable"], 0)
 
-    def _torque_off_everywhere(self) -> tuple[str, ...]:
-        """Torque Enable = 0 to every servo whatever its state; returns who never confirmed.
+    def _torque_off_confirm(self, s: SerialServo) -> bool:
+        result, _error = self._ph.write1ByteTxRx(self._port, s.id, self._addr["torque_enable"], 0)
+        return result == COMM_SUCCESS  # its error bits do not matter here: torque is off
 
-        Each round is a broadcast write (no status packet: it reaches every servo that still
-        listens, even one whose replies are lost) and then a write to each unconfirmed servo by
-        id, whose status packet is the confirmation (its error bits do not matter here).
-        """
-        servos = list(self._servos.values())
-        if not self._reopen_for_torque_off():
-            return tuple(s.name for s in servos)
-        addr = self._addr["torque_enable"]
-
-        def broadcast() -> None:
-            self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, addr, 0)
-            self.torque_off_sent = True
-
-        def confirm(s: _Servo) -> bool:
-            result, _error = self._ph.write1ByteTxRx(self._port, s.id, addr, 0)
-            return result == COMM_SUCCESS
-
-        left = servos
-        try:
-            left = torque_off_rounds(servos, broadcast, confirm)
-        except IO_ERRORS as e:
-            self._lost(e)
-        return tuple(s.name for s in left)
-
-    def poll(self, now_s: float) -> list[str]:
-        """Reconnect, probe silent servos, re-enable servos whose status cleared (never blocks long).
-
-        Returns the joints that came back (answering again, status cleared, port reconnected): they
-        heard no goals meanwhile, so the controller restarts them from their present positions.
-        """
-        with self._lock:
-            if not self._connected:
-                return self._try_reconnect(now_s)
-            if now_s < self._next_probe_any_s:
-                return []
-            due = [s for s in self._servos.values() if s.state != "ok" and now_s >= s.next_probe_s]
-            if not due:
-                return []
-            s = min(due, key=lambda s: s.next_probe_s)  # the longest waiting; the others later
-            self._next_probe_any_s = now_s + PROBE_SPACING_S
-            try:
-                return [s.name] if self._probe(s, now_s) else []
-            except IO_ERRORS as e:
-                self._lost(e)
-                return []
-
-    def _probe(self, s: _Servo, now_s: float) -> bool:
+    def _probe(self, s: SerialServo, now_s: float) -> bool:
         s.next_probe_s = now_s + self.probe_interval_s
         was = s.state
         if was == "silent" and self._ping(s, 1) is None:
@@ -573,7 +378,7 @@ class FeetechBus(Bus):
         try:
             bits = self._read(s, "status", tries=1)
             if bits:
-                s.status_bits = bits
+                s.hw_bits = bits
                 if was != "error":
                     self._note_error(s, bits)
                 return False
@@ -584,63 +389,16 @@ class FeetechBus(Bus):
         except BusError:
             s.state = was
             return False
-        s.status_bits = 0
+        s.hw_bits = 0
         self.log.recovered("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
         return True
-
-    def _try_reconnect(self, now_s: float) -> list[str]:
-        if not self._reconnect.due(now_s, f"{self.port_name}: port gone"):
-            return []
-        self.log.info(
-            "reconnect_attempt",
-            None,
-            f"{self.port_name}: reconnecting (attempt {self._reconnect.attempts}, port gone "
-            f"{self._reconnect.gone_s(now_s):.1f} s of {self._reconnect.timeout_s:.1f} s allowed)",
-        )
-        try:
-            self._connect()
-        except BusDisconnected:
-            return []
-        back = []
-        try:
-            for s in self._servos.values():
-                if self._ping(s, 1) is None:
-                    s.state = "silent"
-                    s.next_probe_s = now_s + self.probe_interval_s
-                    continue
-                try:
-                    self._configure(s, eeprom=False)
-                    if s.status_bits:
-                        s.state = "error"
-                        continue
-                    s.state = "ok"
-                    if self._torque_wanted:
-                        self._enable(s)
-                    back.append(s.name)
-                except BusError as e:
-                    self.log.fault(e)
-        except IO_ERRORS as e:
-            self._lost(e)
-            return []
-        if not back:
-            self._drop_port()
-            return []
-        self._reconnect.back()
-        self.log.recovered("reconnect", None, f"{self.port_name}: reconnected; {len(back)} servos back")
-        return back
-
-    def link_state(self, now_s: float) -> str | None:
-        if self._connected or self._closed:
-            return None
-        r = self._reconnect
-        return f"port lost {r.gone_s(now_s):.1f}s, reconnecting (try {r.attempts})"
 
     def health(self) -> dict[str, str]:
         with self._lock:
             if not self._connected:
                 return {n: "closed" if self._closed else "disconnected" for n in self._servos}
             return {
-                s.name: "error:" + ",".join(status_names(s.status_bits) or ["status"])
+                s.name: "error:" + ",".join(status_names(s.hw_bits) or ["status"])
                 if s.state == "error"
                 else s.state
                 for s in self._servos.values()
