@@ -18,6 +18,7 @@ from speechact.driver.bus.base import BusTimeout
 from speechact.driver.bus.can_mit import CanMitBus
 from speechact.driver.bus.dynamixel import DynamixelBus
 from speechact.driver.bus.feetech import FeetechBus
+from speechact.driver.sinks.robot import MOCK_REPLY_TIMEOUT_MS
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.sim import feetech_chain
 from speechact.sim.dxl_chain import chain_for_robot
@@ -71,7 +72,10 @@ def _make(case: str, *, extra_joint: bool = False):
         joints = list(robot.joints)
         if extra_joint:
             joints.append(dataclasses.replace(joints[0], name="ghost", id=99))
-        return CanMitBus(robot.buses[0], joints, interface="virtual", channel=mock.channel), mock, robot
+        # the in-process mock's replies wait on thread scheduling: the same timeout as `--bus mock`
+        opts = {"interface": "virtual", "channel": mock.channel, "reply_timeout_ms": MOCK_REPLY_TIMEOUT_MS}
+        bus = CanMitBus(robot.buses[0], joints, **opts)
+        return bus, mock, robot
     if case == "dynamixel-hardware":
         spec = os.environ.get("SPEECHACT_DXL_PORT")
         if not spec:
@@ -128,7 +132,7 @@ def _read_all(bus, names, tries: int = 3) -> dict[str, float]:
 def test_open_reads_every_joint(case):
     bus, _, robot = case
     bus.open()
-    pos = bus.read_positions()
+    pos = _read_all(bus, robot.joint_names)
     assert set(pos) == set(robot.joint_names)
     for j in robot.joints:
         lo, hi = j.reachable_rad
@@ -139,7 +143,7 @@ def test_open_reads_every_joint(case):
 def test_torque_on_holds_the_present_position(case):
     bus, _, robot = case
     bus.open()
-    before = bus.read_positions()
+    before = _read_all(bus, robot.joint_names)
     bus.set_torque(True)
     _hold(bus, before, 0.4)
     after = _read_all(bus, robot.joint_names)
@@ -150,7 +154,7 @@ def test_torque_on_holds_the_present_position(case):
 def test_written_goals_are_reached(case):
     bus, _, robot = case
     bus.open()
-    start = bus.read_positions()
+    start = _read_all(bus, robot.joint_names)
     bus.set_torque(True)
     goal = {}
     for j in robot.joints:
