@@ -95,10 +95,25 @@ class DynamixelBus(SerialServoBus):
     port_cls = LatencyPort
     servo_cls = _Servo
     comm_rx_corrupt = COMM_RX_CORRUPT
+    sync_read_cls = GroupSyncRead
+    present_addr = ADDR["present_position"]
+    present_size = 4
 
     def __init__(self, cfg: BusConfig, joints: Sequence[JointConfig], **options) -> None:
         super().__init__(cfg, joints, **options)
         self._ph = PacketHandler(2.0)
+
+    def _decode_present(self, s: _Servo, data: list[int]) -> float:
+        return s.model.ticks_to_rad(int.from_bytes(bytes(data[:4]), "little", signed=True))
+
+    def _read_present(self, s: _Servo) -> float:
+        return s.model.ticks_to_rad(
+            self._read(s, ADDR["present_position"], 4, "read present position", signed=True)
+        )
+
+    def _reply_error(self, s: _Servo, error: int) -> None:
+        if error & STATUS_ALERT:
+            self._note_alert(s)
 
     def open(self) -> None:
         """Connect, ping and configure every servo; raises if any servo is missing or faulty."""
@@ -262,60 +277,6 @@ class DynamixelBus(SerialServoBus):
         return s.model.ticks_to_rad(ticks)
 
     # ----------------------------------------------------------------- contract
-    def _read_positions(self) -> dict[str, float]:
-        usable = [s for s in self._servos.values() if s.state in ("ok", "error")]
-        if not usable:
-            return {}
-        ids = tuple(s.id for s in usable)
-        if ids != self._sync_ids or self._gsr is None:
-            self._gsr = GroupSyncRead(self._port, self._ph, ADDR["present_position"], 4)
-            for i in ids:
-                self._gsr.addParam(i)
-            self._sync_ids = ids
-        out: dict[str, float] = {}
-        self.stats["sync_reads"] += 1
-        rest: list[_Servo] = usable
-        if self._gsr.txPacket() == COMM_SUCCESS:
-            rest = []
-            t_prev = self._clock()
-            for k, s in enumerate(usable):
-                data, result, error = self._ph.readRx(self._port, s.id, 4)
-                t_now = self._clock()
-                if result == COMM_SUCCESS and t_now - t_prev > self.late_s:
-                    self.log.note(
-                        "late",
-                        s.name,
-                        f"joint {s.name!r} id {s.id}: status {1e3 * (t_now - t_prev):.0f} ms late",
-                    )
-                t_prev = t_now
-                if result != COMM_SUCCESS:
-                    if result == COMM_RX_CORRUPT:
-                        self.log.fault(
-                            CorruptReply(
-                                f"joint {s.name!r} id {s.id}: corrupt status in sync read",
-                                joint=s.name,
-                                servo_id=s.id,
-                            )
-                        )
-                    rest = usable[k:]  # later replies may have been consumed while waiting: ask each
-                    break
-                out[s.name] = s.model.ticks_to_rad(int.from_bytes(bytes(data[:4]), "little", signed=True))
-                if error & STATUS_ALERT:
-                    self._note_alert(s)
-        for s in rest:
-            self.stats["fallback_reads"] += 1
-            try:
-                out[s.name] = s.model.ticks_to_rad(
-                    self._read(s, ADDR["present_position"], 4, "read present position", signed=True)
-                )
-            except (BusTimeout, CorruptReply) as e:
-                s.state = "silent"
-                s.next_probe_s = self._clock() + self.probe_interval_s
-                self.log.fault(e)
-            except BusError as e:
-                self.log.fault(e)
-        return out
-
     def write_positions(self, positions: dict[str, float]) -> None:
         with self._lock:
             if not self._connected:

@@ -107,9 +107,12 @@ class FeetechBus(SerialServoBus):
     kind = "feetech"
     port_cls = FeetechPort
     comm_rx_corrupt = COMM_RX_CORRUPT
+    sync_read_cls = GroupSyncRead
+    present_size = 2
 
     def __init__(self, cfg: BusConfig, joints: Sequence[JointConfig], **options) -> None:
         self.series = _series_of(joints)
+        self.present_addr = self.series.by_name["present_position"].address
         super().__init__(cfg, joints, **options)
         self._addr = {n: r.address for n, r in self.series.by_name.items()}
         self._sign = self.series.sign_bits
@@ -283,62 +286,15 @@ class FeetechBus(SerialServoBus):
         return s.model.ticks_to_rad(ticks)
 
     # ----------------------------------------------------------------- contract
-    def _decode_position(self, s: SerialServo, data) -> float:
+    def _decode_present(self, s: SerialServo, data: list[int]) -> float:
         raw = SCS_MAKEWORD(data[0], data[1])  # in the SDK's current byte order
         return s.model.ticks_to_rad(decode_sign_magnitude(raw, self._sign.get("present_position")))
 
-    def _read_positions(self) -> dict[str, float]:
-        usable = [s for s in self._servos.values() if s.state in ("ok", "error")]
-        if not usable:
-            return {}
-        ids = tuple(s.id for s in usable)
-        addr = self._addr["present_position"]
-        if ids != self._sync_ids or self._gsr is None:
-            self._gsr = GroupSyncRead(self._port, self._ph, addr, 2)
-            for i in ids:
-                self._gsr.addParam(i)
-            self._sync_ids = ids
-        out: dict[str, float] = {}
-        self.stats["sync_reads"] += 1
-        rest: list[SerialServo] = usable
-        if self._gsr.txPacket() == COMM_SUCCESS:
-            rest = []
-            t_prev = self._clock()
-            for k, s in enumerate(usable):
-                data, result, error = self._ph.readRx(self._port, s.id, 2)
-                t_now = self._clock()
-                if result == COMM_SUCCESS and t_now - t_prev > self.late_s:
-                    self.log.note(
-                        "late",
-                        s.name,
-                        f"joint {s.name!r} id {s.id}: status {1e3 * (t_now - t_prev):.0f} ms late",
-                    )
-                t_prev = t_now
-                if result != COMM_SUCCESS or len(data) < 2:
-                    if result == COMM_RX_CORRUPT:
-                        self.log.fault(
-                            CorruptReply(
-                                f"joint {s.name!r} id {s.id}: corrupt status in sync read",
-                                joint=s.name,
-                                servo_id=s.id,
-                            )
-                        )
-                    rest = usable[k:]  # later replies may have been consumed while waiting: ask each
-                    break
-                out[s.name] = self._decode_position(s, data)
-                if error:
-                    self._note_error(s, error)
-        for s in rest:
-            self.stats["fallback_reads"] += 1
-            try:
-                out[s.name] = s.model.ticks_to_rad(self._read(s, "present_position"))
-            except (BusTimeout, CorruptReply) as e:
-                s.state = "silent"
-                s.next_probe_s = self._clock() + self.probe_interval_s
-                self.log.fault(e)
-            except BusError as e:
-                self.log.fault(e)
-        return out
+    def _read_present(self, s: SerialServo) -> float:
+        return s.model.ticks_to_rad(self._read(s, "present_position"))
+
+    def _reply_error(self, s: SerialServo, error: int) -> None:
+        self._note_error(s, error)
 
     def write_positions(self, positions: dict[str, float]) -> None:
         with self._lock:

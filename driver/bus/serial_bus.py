@@ -12,10 +12,12 @@ calls and result codes). The base owns what does not depend on the protocol:
   who never confirmed), ``poll`` (reconnect, or probe at most one silent or faulted servo per
   ``PROBE_SPACING_S``).
 
-A driver implements the protocol hooks: ``open``, ``_read_positions``, ``write_positions``,
-``health``, ``_configure(servo, eeprom=)``, ``_enable(servo)``, ``_probe(servo, now_s)``,
-``_torque_off_broadcast()`` / ``_torque_off_confirm(servo)``, and sets ``port_cls``, ``kind``,
-``comm_rx_corrupt`` (the SDK's code) and ``self._ph`` (the SDK packet handler).
+A driver implements the protocol hooks: ``open``, ``write_positions``, ``health``,
+``_configure(servo, eeprom=)``, ``_enable(servo)``, ``_probe(servo, now_s)``,
+``_torque_off_broadcast()`` / ``_torque_off_confirm(servo)``, ``_decode_present`` /
+``_read_present`` / ``_reply_error`` (for the shared sync read), and sets ``kind``, ``port_cls``,
+``sync_read_cls``, ``comm_rx_corrupt`` (the SDK's), ``present_addr`` / ``present_size`` and
+``self._ph`` (the SDK packet handler).
 """
 
 from __future__ import annotations
@@ -26,7 +28,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from speechact.driver.bus.base import Bus, BusDisconnected, BusError, CorruptReply, ReconnectTimer
+from speechact.driver.bus.base import (
+    Bus,
+    BusDisconnected,
+    BusError,
+    BusTimeout,
+    CorruptReply,
+    ReconnectTimer,
+)
 from speechact.driver.bus.serial_port import (
     IO_ERRORS,
     PROBE_SPACING_S,
@@ -68,6 +77,9 @@ class SerialServoBus(Bus):
     servo_cls = SerialServo
     port_cls: type = type(None)
     comm_rx_corrupt = -1  # the SDK's COMM_RX_CORRUPT
+    sync_read_cls: type = type(None)  # the SDK's GroupSyncRead
+    present_addr = 0  # Present Position: address and size in bytes
+    present_size = 2
 
     def __init__(
         self,
@@ -132,7 +144,16 @@ class SerialServoBus(Bus):
     def _probe(self, s: SerialServo, now_s: float) -> bool:
         raise NotImplementedError
 
-    def _read_positions(self) -> dict[str, float]:
+    def _decode_present(self, s: SerialServo, data: list[int]) -> float:
+        """Present Position bytes of a sync-read reply -> rad."""
+        raise NotImplementedError
+
+    def _read_present(self, s: SerialServo) -> float:
+        """Present Position of one servo, read on its own (rad); typed errors on failure."""
+        raise NotImplementedError
+
+    def _reply_error(self, s: SerialServo, error: int) -> None:
+        """The error byte of a status packet that carried data: report what it flags."""
         raise NotImplementedError
 
     def _torque_off_broadcast(self) -> None:
@@ -196,6 +217,61 @@ class SerialServoBus(Bus):
             except IO_ERRORS as e:
                 self._lost(e)
                 return {}
+
+    def _read_positions(self) -> dict[str, float]:
+        """One sync read of Present Position (``present_addr``, ``present_size``); servos whose
+        reply did not come (and every later one: their replies may have been consumed while
+        waiting) are read one by one, and a servo that fails that too is marked silent."""
+        usable = [s for s in self._servos.values() if s.state in ("ok", "error")]
+        if not usable:
+            return {}
+        ids = tuple(s.id for s in usable)
+        if ids != self._sync_ids or self._gsr is None:
+            self._gsr = self.sync_read_cls(self._port, self._ph, self.present_addr, self.present_size)
+            for i in ids:
+                self._gsr.addParam(i)
+            self._sync_ids = ids
+        out: dict[str, float] = {}
+        self.stats["sync_reads"] += 1
+        rest: list[SerialServo] = usable
+        if self._gsr.txPacket() == COMM_SUCCESS:
+            rest = []
+            t_prev = self._clock()
+            for k, s in enumerate(usable):
+                data, result, error = self._ph.readRx(self._port, s.id, self.present_size)
+                t_now = self._clock()
+                if result == COMM_SUCCESS and t_now - t_prev > self.late_s:
+                    self.log.note(
+                        "late",
+                        s.name,
+                        f"joint {s.name!r} id {s.id}: status {1e3 * (t_now - t_prev):.0f} ms late",
+                    )
+                t_prev = t_now
+                if result != COMM_SUCCESS or len(data) < self.present_size:
+                    if result == self.comm_rx_corrupt:
+                        self.log.fault(
+                            CorruptReply(
+                                f"joint {s.name!r} id {s.id}: corrupt status in sync read",
+                                joint=s.name,
+                                servo_id=s.id,
+                            )
+                        )
+                    rest = usable[k:]
+                    break
+                out[s.name] = self._decode_present(s, data)
+                if error:
+                    self._reply_error(s, error)
+        for s in rest:
+            self.stats["fallback_reads"] += 1
+            try:
+                out[s.name] = self._read_present(s)
+            except (BusTimeout, CorruptReply) as e:
+                s.state = "silent"
+                s.next_probe_s = self._clock() + self.probe_interval_s
+                self.log.fault(e)
+            except BusError as e:
+                self.log.fault(e)
+        return out
 
     def set_torque(self, enabled: bool) -> None:
         with self._lock:
