@@ -1,8 +1,8 @@
 # An SO-101-style follower arm (LeRobot / TheRobotStudio): six Feetech STS3215 servos on one
 # USB serial adapter (ids 1..6, 1 Mbps), driven by the SMPL-X RIGHT arm, as if the robot were
 # that arm seen from behind: base pan <- how far the arm is raised sideways, shoulder lift <-
-# raised forward, elbow <- elbow flexion, wrist flex / roll <- the wrist's bend and the
-# forearm's twist. The gripper is not driven (it holds neutral_rad, half open): speech motion
+# raised forward, elbow <- elbow flexion, wrist flex / roll <- the wrist's bend and twist
+# (its local rotation: the elbow's flexion does not leak into the roll). The gripper is not driven (it holds neutral_rad, half open): speech motion
 # carries little reliable hand closure.
 #
 # Angles are the servos' radians, 0 = centre tick 2048 (4096 ticks per turn). With a LeRobot
@@ -46,6 +46,6 @@ joints:
   - {name: wrist_flex,    id: 4, min_rad: -1.55, max_rad: 1.55,
      source: {rotation: [R_Wrist], order: ZYX, axis: Z}}
   - {name: wrist_roll,    id: 5, min_rad: -2.6, max_rad: 2.6,
-     source: {rotation: [R_Elbow, R_Wrist], order: XYZ, axis: X}}
+     source: {rotation: [R_Wrist], order: XYZ, axis: X}}
   - {name: gripper,       id: 6, min_rad: -0.9, max_rad: 0.9, neutral_rad: 0.0,
      source: null}
