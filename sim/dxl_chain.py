@@ -366,15 +366,6 @@ class DxlChain(PtyChain):
         m = s.model.model_number
         return self._status(s, [m & 0xFF, m >> 8, s.get("firmware_version")])
 
-    def _renumber(self, s: SimServo) -> None:
-        new = s.get("id")
-        if new in self.servos:
-            s.set("id", s.servo_id)
-            return
-        del self.servos[s.servo_id]
-        s.servo_id = new
-        self.servos[new] = s
-
     def _sync_write(self, params: bytes, now: float) -> None:
         if len(params) < 4:
             return

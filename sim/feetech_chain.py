@@ -292,15 +292,6 @@ class FeetechChain(PtyChain):
         if self.goal_log is not None and address == s._reg["goal_position"].address:
             self.goal_log.append((now, s.servo_id, s.get("goal_position")))
 
-    def _renumber(self, s: SimFeetechServo) -> None:
-        new = s.get("id")
-        if new in self.servos:
-            s.set("id", s.servo_id)
-            return
-        del self.servos[s.servo_id]
-        s.servo_id = new
-        self.servos[new] = s
-
     def _sync_write(self, params: bytes, now: float) -> None:
         if len(params) < 2:
             return

@@ -220,6 +220,16 @@ class PtyChain:
         except OSError:
             pass
 
+    def _renumber(self, s) -> None:
+        """After a write of a servo's ID register: file it under its new id (a taken id is refused)."""
+        new = s.get("id")
+        if new in self.servos:
+            s.set("id", s.servo_id)
+            return
+        del self.servos[s.servo_id]
+        s.servo_id = new
+        self.servos[new] = s
+
     def _answering(self, sid: int):
         s = self.servos.get(sid)
         if s is None or "silent" in s.faults:

@@ -28,6 +28,7 @@ from speechact.retarget_robot.feetech_table import (
     rad_s_to_goal_speed,
 )
 from speechact.sim.feetech_chain import FeetechChain, chain_for_robot
+from tests.driver.test_bus_dynamixel import _tick_until
 
 ROBOT = load_robot(example_robot_path("so101_follower"))
 LATENCY_MS = 8.0
@@ -54,20 +55,6 @@ def rig():
     finally:
         bus.close()
         chain.close()
-
-
-def _tick_until(bus, pred, timeout_s=3.0, goals=None):
-    """Run write/read/poll like the control loop until ``pred()`` or the timeout; returns pred()."""
-    t_end = time.monotonic() + timeout_s
-    goals = goals or {n: 0.0 for n in bus.joint_names}
-    while time.monotonic() < t_end:
-        bus.write_positions(goals)
-        bus.read_positions()
-        bus.poll(time.monotonic())
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 def test_open_configures_limits_behind_the_lock_and_the_backstops(rig):
