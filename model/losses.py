@@ -74,6 +74,7 @@ def reconstruction_loss(
     *,
     point_weights: torch.Tensor | None = None,
     boundary_acc_weight: float = 0.0,
+    boundary_excess_weight: float = 0.0,
     w_m: int = 4,
 ) -> dict[str, torch.Tensor]:
     """Eq. 2: L1 on points + alpha_vel * L1 on velocities + alpha_acc * L1 on accelerations.
@@ -84,8 +85,10 @@ def reconstruction_loss(
     one and two orders of magnitude below the points' L1 at equal weights).
     point_weights (P,): per-point weights of all three terms (None: the plain mean).
     boundary_acc_weight: an extra L1 on the accelerations that straddle code-window boundaries
-    (``boundary_frames``), where the causal decoder's upsampling puts its jumps.
-    Returns dict(rec, points, vel, acc, acc_boundary).
+    (``boundary_frames``), where the causal decoder's upsampling puts its jumps;
+    boundary_excess_weight: ``excess_acceleration_loss`` at those frames only (a jump costs,
+    matching the real motion's acceleration does not, so gesture energy is not pulled down).
+    Returns dict(rec, points, vel, acc, acc_boundary, excess_boundary).
     """
     w = point_weights
     points = _l1(recon, target, w)
@@ -100,23 +103,42 @@ def reconstruction_loss(
         rec = rec + boundary_acc_weight * acc_b
     else:
         acc_b = torch.zeros((), device=recon.device)
-    return {"rec": rec, "points": points, "vel": vel, "acc": acc, "acc_boundary": acc_b}
+    if boundary_excess_weight > 0 and acc_r.shape[1] > 0:
+        at = boundary_frames(recon.shape[1], w_m, recon.device)
+        ex_b = excess_acceleration_loss(recon, target, w, frames=at)
+        rec = rec + boundary_excess_weight * ex_b
+    else:
+        ex_b = torch.zeros((), device=recon.device)
+    return {
+        "rec": rec,
+        "points": points,
+        "vel": vel,
+        "acc": acc,
+        "acc_boundary": acc_b,
+        "excess_boundary": ex_b,
+    }
 
 
 def excess_acceleration_loss(
-    pred: torch.Tensor, reference: torch.Tensor, point_weights: torch.Tensor | None = None
+    pred: torch.Tensor,
+    reference: torch.Tensor,
+    point_weights: torch.Tensor | None = None,
+    frames: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Smoothness-only term: mean over frames and points of relu(|a_pred| - |a_ref|), a = second
     difference (m/frame^2), |.| the 3-D norm. Zero while ``pred`` accelerates no harder than
     ``reference`` at each point and frame; no pull towards any particular pose.
 
-    pred, reference: (B, T, P, 3) metres; point_weights (P,) as in ``reconstruction_loss``.
+    pred, reference: (B, T, P, 3) metres; point_weights (P,) as in ``reconstruction_loss``;
+    frames: (T-2,) bool, only those second differences count (``boundary_frames``).
     """
 
     def acc_norm(x: torch.Tensor) -> torch.Tensor:
         return (x[:, 2:] - 2.0 * x[:, 1:-1] + x[:, :-2]).norm(dim=-1)  # (B, T-2, P)
 
     excess = F.relu(acc_norm(pred) - acc_norm(reference).detach())  # (B, T-2, P)
+    if frames is not None:
+        excess = excess[:, frames]
     if point_weights is None:
         return excess.mean()
     per_point = excess.mean(dim=(0, 1))
