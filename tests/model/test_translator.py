@@ -541,3 +541,22 @@ def test_forward_with_a_state_continues_the_stream_like_one_parallel_pass():
         b, state = tr(mfcc[:, 48:], speaker, prev[:, 12:], state, 12)
     tol = {"n": TINY.w_m * TINY.mfcc_dim, "layers": TINY.retention.layers + 2}
     assert_f32_close(torch.cat([a, b], dim=1), whole, **tol, what="two chunks with the state carried")
+
+
+def test_model_config_takes_onset_from_the_translator_only():
+    """translator.onset is the key; features.onset in a model-size file is refused (the face
+    takes the MFCC alone), naming the file and the key."""
+    import yaml
+
+    from speechact.model.train_config import model_config_from_dict, resolve_config_path
+
+    d = yaml.safe_load(resolve_config_path("tiny", "model").read_text())
+    d["translator"]["onset"] = True
+    assert model_config_from_dict(d, "tiny.yaml").translator.in_features == 65
+    d["features"] = {"onset": True}
+    with pytest.raises(InputError, match=r"tiny.yaml: features.onset is set by translator.onset"):
+        model_config_from_dict(d, "tiny.yaml")
+    paper = yaml.safe_load(resolve_config_path("paper", "model").read_text())
+    tc = model_config_from_dict(paper, "paper.yaml").translator
+    assert (tc.retention.layers, tc.retention.dim, tc.retention.heads) == (16, 256, 16)
+    assert tc.audio_encoder == "conv" and tc.onset and tc.lookahead_windows == 0
