@@ -116,8 +116,12 @@ def test_status_line_shows_a_lost_port_and_the_recent_rate():
             pass
     assert any("port lost" in s and "reconnecting" in s for s in seen), seen[-5:]
     assert any(" 0Hz" in s for s in seen if "port lost" in s)  # nothing is being written
-    hz = int(re.search(r" (\d+)Hz", seen[10]).group(1))  # before the loss: the control rate
-    assert 80 <= hz <= 120, seen[10]
+    before = [
+        int(re.search(r" (\d+)Hz", s).group(1))
+        for s in seen
+        if "port lost" not in s and ("track" in s or "ramp" in s)
+    ]
+    assert before and 80 <= max(before) <= 120, seen  # before the loss: the control rate
 
 
 def test_status_is_a_line_every_few_seconds_when_stderr_is_not_a_terminal(tmp_path):
@@ -180,7 +184,6 @@ def test_a_killed_stream_still_gets_torque_off_from_the_bus_guard():
 
     robot = load_robot(DXL)
     with chain_for_robot(robot) as chain:
-        chain.start()
         p = subprocess.Popen(
             [sys.executable, "-m", "speechact.driver.cli", "stream", "--motion", REC, "--robot", str(DXL),
              "--bus", f"dynamixel:{chain.path}", "--quiet"],
@@ -214,7 +217,6 @@ def test_the_guard_stays_quiet_after_a_normal_end_and_reaches_can_motors_after_a
 
     robot = load_robot(CAN)
     with motors_for_robot(robot) as bank:
-        bank.start()
         ids = tuple(j.id for j in robot.joints)
         target = GuardTarget("can", ids, interface="virtual", channel=bank.channel)
         g = Guard.start([target])  # a separate process cannot reach the in-process virtual bus,
