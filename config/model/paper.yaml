@@ -4,6 +4,9 @@
 # RetNet class's defaults, 2 layers x 8 heads, are not what the trainer builds). The FFN width
 # is not in the paper: 512 = 2 x dim with the doubled value width (RetNet's convention).
 # Needs a GPU to train in reasonable time; see config/train/paper.yaml.
+# Live cost (benchmarks/engine_bench.py, README "Performance"): at 16 layers the engine's
+# real-time factor on one CPU core is about 0.11, over the 0.1 budget, so this is an offline
+# (or multi-thread) size; with `layers: 8` it is about 0.074 and streams live on one core.
 points:
   num_surface: 256          # + 52 keypoints = 308 hybrid points per frame
   body_model: mannequin-x   # or a path to SMPLX_NEUTRAL.npz
