@@ -121,6 +121,11 @@ GRAPH_OUTPUTS: dict[str, tuple[str, ...]] = {
     "gp": ("poses", "trans"),
     "face_step": ("jaw", "expressions", "new_cache"),
 }
+# The translator step of a conv audio encoder carries the encoder's cache as well.
+CONV_TRANSLATOR_INPUTS = ("mfcc_window", "speaker", "prev_code", "state", "enc_cache", "cos", "sin")
+CONV_TRANSLATOR_OUTPUTS = ("logits", "new_state", "new_enc_cache")
+AUDIO_ENCODERS = ("linear", "conv")
+MAX_LOOKAHEAD_WINDOWS = 3
 # Where the bundled model lives inside the installed package (issue #8 puts it there).
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "assets" / "default"
 # Offline calls of the decoder / G_P / face are split into pieces of this many windows, so a
@@ -177,6 +182,10 @@ class ModelMeta:
     and ``face_cache_size``: values in the decoder's and the face encoder's flat caches (1, S).
     ``rotary_base``/``head_dim``: the rotary phase settings. ``graphs``: name -> {file, bytes,
     sha256}. ``source``: the file the metadata came from (for error messages).
+    ``audio_encoder``: "linear" or "conv" (then ``encoder_cache_size`` values in the translator
+    step's extra cache, and the translator state is the pair (retention state, encoder cache));
+    ``lookahead_windows``: code n sees audio up to window n + d (d windows of added latency).
+    All three are absent in metadata written before them: linear, 0, 0.
     """
 
     format_version: int
@@ -197,6 +206,24 @@ class ModelMeta:
     weights_dtype: str
     raw: dict
     source: str
+    audio_encoder: str = "linear"
+    encoder_cache_size: int = 0
+    lookahead_windows: int = 0
+
+    @property
+    def translator_inputs(self) -> tuple[str, ...]:
+        """Input names of this model's translator step graph."""
+        return CONV_TRANSLATOR_INPUTS if self.audio_encoder == "conv" else GRAPH_INPUTS["translator_step"]
+
+    @property
+    def translator_outputs(self) -> tuple[str, ...]:
+        """Output names of this model's translator step graph."""
+        return CONV_TRANSLATOR_OUTPUTS if self.audio_encoder == "conv" else GRAPH_OUTPUTS["translator_step"]
+
+    @property
+    def lookahead_s(self) -> float:
+        """Latency the lookahead adds: lookahead_windows code windows (s)."""
+        return self.lookahead_windows * self.window_s
 
     @property
     def speaker_names(self) -> list[str]:
@@ -302,6 +329,19 @@ class ModelMeta:
             raise InputError(
                 f"{twhere}: key 'num_speakers' is {num_spk} but 'speakers' lists {len(speakers)}"
             )
+        encoder = _get(tr, "audio_encoder", str, twhere) if "audio_encoder" in tr else "linear"
+        if encoder not in AUDIO_ENCODERS:
+            raise InputError(
+                f"{twhere}: key 'audio_encoder' must be one of {AUDIO_ENCODERS}, got {encoder!r}"
+            )
+        enc_cache = 0
+        if encoder == "conv":
+            enc_cache = _positive(_get(tr, "encoder_cache_size", int, twhere), twhere, "encoder_cache_size")
+        lookahead = _get(tr, "lookahead_windows", int, twhere) if "lookahead_windows" in tr else 0
+        if not 0 <= lookahead <= MAX_LOOKAHEAD_WINDOWS:
+            raise InputError(
+                f"{twhere}: key 'lookahead_windows' must be 0..{MAX_LOOKAHEAD_WINDOWS}, got {lookahead}"
+            )
         dec = _get(d, "decoder", dict, where)
         dec_cache = _get(dec, "cache_size", int, f"{where}: key 'decoder'")
         face = _get(d, "face", dict, where)
@@ -348,6 +388,9 @@ class ModelMeta:
             weights_dtype=weights_dtype,
             raw=d,
             source=where,
+            audio_encoder=encoder,
+            encoder_cache_size=enc_cache,
+            lookahead_windows=lookahead,
         )
 
     @classmethod
@@ -450,12 +493,20 @@ class Runner(Protocol):
         mfcc_window: np.ndarray,
         speaker: int,
         prev_code: int,
-        state: np.ndarray,
+        state,
         cos: np.ndarray,
         sin: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """mfcc_window (w_m, F) raw MFCC, speaker row, previous code (bos at window 0), state
-        ``meta.state_shape``, cos/sin (1, head_dim/2) -> (logits (num_codes,), new state)."""
+    ) -> tuple[np.ndarray, Any]:
+        """mfcc_window (w_m, F) raw features (``meta.features.num_features`` values per frame),
+        speaker row, previous code (bos at window 0), state (from ``_zeros_state``: an array of
+        ``meta.state_shape``, or with the conv encoder the pair (that, encoder cache (1,
+        encoder_cache_size)); pass it on opaquely), cos/sin (1, head_dim/2) -> (logits
+        (num_codes,), new state). With lookahead d: audio window m >= d gives code m - d."""
+        ...
+
+    def translator_warmup(self, mfcc_window: np.ndarray, state):
+        """Lookahead warm-up (audio windows 0..d-1, which no code uses): the state with only the
+        conv encoder's cache advanced (unchanged for the linear encoder)."""
         ...
 
     def decode(self, codes: np.ndarray, cache: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -469,14 +520,20 @@ class Runner(Protocol):
     def face(
         self, mfcc: np.ndarray, speaker: int, cache: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """mfcc (T, F) raw MFCC, speaker row, cache (1, face_cache_size) -> (jaw (T, 3), expressions
-        (T, 100), new cache)."""
+        """mfcc (T, F) raw MFCC (the first ``n_mfcc`` columns are used: an onset column after them
+        is ignored), speaker row, cache (1, face_cache_size) -> (jaw (T, 3), expressions (T, 100),
+        new cache)."""
         ...
 
 
-def _zeros_state(meta: ModelMeta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _zeros_state(meta: ModelMeta) -> tuple[Any, np.ndarray, np.ndarray]:
+    """Zero (translator state, decoder cache, face cache) of a new stream. The translator state
+    is the retention state, or (retention state, encoder cache) with the conv audio encoder."""
+    state = np.zeros(meta.state_shape, np.float32)
+    if meta.audio_encoder == "conv":
+        state = (state, np.zeros((1, meta.encoder_cache_size), np.float32))
     return (
-        np.zeros(meta.state_shape, np.float32),
+        state,
         np.zeros((1, meta.decoder_cache_size), np.float32),
         np.zeros((1, meta.face_cache_size), np.float32),
     )
@@ -533,20 +590,25 @@ class OnnxRunner:
         meta = self.meta
         ins = {i.name: i.shape for i in sess.get_inputs()}
         outs = {o.name: o.shape for o in sess.get_outputs()}
-        if tuple(ins) != GRAPH_INPUTS[name] or tuple(outs) != GRAPH_OUTPUTS[name]:
+        want_in, want_out = GRAPH_INPUTS[name], GRAPH_OUTPUTS[name]
+        if name == "translator_step":
+            want_in, want_out = meta.translator_inputs, meta.translator_outputs
+        if tuple(ins) != want_in or tuple(outs) != want_out:
             raise InputError(
                 f"{path}: graph inputs {list(ins)} / outputs {list(outs)}, expected "
-                f"{list(GRAPH_INPUTS[name])} / {list(GRAPH_OUTPUTS[name])}"
+                f"{list(want_in)} / {list(want_out)} (translator.audio_encoder: {meta.audio_encoder})"
             )
         expect: dict[str, tuple[str, Any]] = {}
         f = meta.features.n_mfcc
         if name == "translator_step":
             expect = {
                 "state": ("translator.state_shape", list(meta.state_shape)),
-                "mfcc_window": ("w_m", [1, meta.w_m, f]),
+                "mfcc_window": ("w_m", [1, meta.w_m, meta.features.num_features]),
                 "cos": ("translator.head_dim", [1, meta.head_dim // 2]),
                 "logits": ("num_codes", [1, meta.num_codes]),
             }
+            if meta.audio_encoder == "conv":
+                expect["enc_cache"] = ("translator.encoder_cache_size", [1, meta.encoder_cache_size])
         elif name == "decoder_step":
             expect = {"cache": ("decoder.cache_size", [1, meta.decoder_cache_size])}
             pts = outs["points"]
@@ -563,7 +625,10 @@ class OnnxRunner:
                     f"'num_points' says {meta.num_points}"
                 )
         elif name == "face_step":
-            expect = {"cache": ("face.cache_size", [1, meta.face_cache_size])}
+            expect = {
+                "cache": ("face.cache_size", [1, meta.face_cache_size]),
+                "mfcc": ("features.n_mfcc", [1, ins["mfcc"][1], f]),
+            }
         shapes = {**ins, **outs}
         for tensor, (key, want) in expect.items():
             if shapes[tensor] != want:
@@ -575,18 +640,28 @@ class OnnxRunner:
     def translator_step(self, mfcc_window, speaker, prev_code, state, cos, sin):
         self._speaker[0] = speaker
         self._prev[0] = prev_code
-        logits, state = self._tr.run(
-            None,
-            {
-                "mfcc_window": np.ascontiguousarray(mfcc_window, np.float32)[None],
-                "speaker": self._speaker,
-                "prev_code": self._prev,
-                "state": state,
-                "cos": cos,
-                "sin": sin,
-            },
-        )
+        feeds = {
+            "mfcc_window": np.ascontiguousarray(mfcc_window, np.float32)[None],
+            "speaker": self._speaker,
+            "prev_code": self._prev,
+            "state": state,
+            "cos": cos,
+            "sin": sin,
+        }
+        if self.meta.audio_encoder == "conv":
+            feeds["state"], feeds["enc_cache"] = state
+            logits, ret, cache = self._tr.run(None, feeds)
+            return logits[0], (ret, cache)
+        logits, state = self._tr.run(None, feeds)
         return logits[0], state
+
+    def translator_warmup(self, mfcc_window, state):
+        if self.meta.audio_encoder != "conv":
+            return state
+        # the same graph with placeholder code inputs: only the encoder cache is kept
+        cos = np.ones((1, self.meta.head_dim // 2), np.float32)
+        _, (_, cache) = self.translator_step(mfcc_window, 0, self.meta.bos, state, cos, np.zeros_like(cos))
+        return state[0], cache
 
     def decode(self, codes, cache):
         points, cache = self._dec.run(
@@ -600,9 +675,9 @@ class OnnxRunner:
 
     def face(self, mfcc, speaker, cache):
         self._speaker[0] = speaker
+        mfcc = np.ascontiguousarray(np.asarray(mfcc)[:, : self.meta.features.n_mfcc], np.float32)
         jaw, expressions, cache = self._face.run(
-            None,
-            {"mfcc": np.ascontiguousarray(mfcc, np.float32)[None], "speaker": self._speaker, "cache": cache},
+            None, {"mfcc": mfcc[None], "speaker": self._speaker, "cache": cache}
         )
         return jaw[0], expressions[0], cache
 
@@ -723,7 +798,7 @@ class MotionEngine:
         self.seed = int(seed)
         self._clock = clock
         self._mfcc = MfccStream(meta.features)
-        w_m, f = meta.w_m, meta.features.n_mfcc
+        w_m, f = meta.w_m, meta.features.num_features  # num_features: + the onset channel (T1a)
         self._window = np.zeros((w_m, f), np.float32)  # MFCC frames of the window being filled
         self._poses = np.zeros((w_m, layout.POSE_DIM), np.float32)
         self._vad = None
@@ -753,7 +828,9 @@ class MotionEngine:
         self._mfcc.reset()
         self._filled = 0  # MFCC frames in self._window
         self._windows = 0  # windows decoded
-        self._prev = self.meta.bos
+        self._ahead: list[np.ndarray] = []  # lookahead: feature windows not yet decoded (T1a)
+        # sampling starts from a seeded random code (as the authors sample), argmax from BOS
+        self._prev = self.meta.bos if self.temperature == 0 else int(self._rng.integers(self.meta.num_codes))
         self._frames_out = 0
         self._finished = False
         self.codes = array("q")  # the decoded code of every window (compact for day-long streams)
@@ -795,7 +872,8 @@ class MotionEngine:
         origin = self._clock() if arrival_s is None else float(arrival_s)
         total = num_frames(self._mfcc.samples_received)
         t0 = time.perf_counter()
-        pad = padding_samples(self._mfcc.samples_received, self.meta.w_m, self.meta.features)
+        n, d = self._mfcc.samples_received, self.meta.lookahead_windows  # + d windows of silence
+        pad = padding_samples(n, self.meta.w_m, self.meta.features, extra_windows=d)
         feats = [self._mfcc.push(np.zeros(pad, np.float32))] if pad else []
         feats.append(self._mfcc.flush())
         t1 = time.perf_counter()
@@ -824,8 +902,15 @@ class MotionEngine:
         """One code window: translator -> code -> decoder -> G_P; face; frames."""
         meta, r, times = self.meta, self.runner, self.stage_s
         t0 = time.perf_counter()
+        audio = self._window
+        if meta.lookahead_windows:  # lookahead d (T1a, issue 16.5): code n sees audio window n + d
+            self._ahead.append(self._window.copy())
+            if len(self._ahead) <= meta.lookahead_windows:  # audio windows 0..d-1: no code yet
+                self._state = r.translator_warmup(self._window, self._state)
+                return []
+            self._window, audio = self._ahead.pop(0), self._ahead[-1]  # window n for the face
         cos, sin = rotary_cos_sin(self._windows, meta.head_dim, meta.rotary_base)
-        logits, self._state = r.translator_step(self._window, self.speaker, self._prev, self._state, cos, sin)
+        logits, self._state = r.translator_step(audio, self.speaker, self._prev, self._state, cos, sin)
         code = sample_code(logits, self.temperature, self.top_k, self._rng)
         t1 = time.perf_counter()
         points, self._dec_cache = r.decode(np.array([code], np.int64), self._dec_cache)
@@ -888,6 +973,7 @@ class MotionEngine:
             "speaker": self.speaker_name,
             "temperature": self.temperature,
             "seed": self.seed,
+            "lookahead_ms": 1e3 * self.meta.lookahead_s,  # latency the model's lookahead adds
             "vad": self._vad is not None,
             "idle": self._shaper is not None,
             "expressiveness": self.expressiveness,
@@ -910,12 +996,13 @@ def _window_probs(buf, w_m: int) -> np.ndarray:
     return np.clip(out, 0.0, 1.0)
 
 
-def padding_samples(n_samples: int, w_m: int, cfg: MfccConfig) -> int:
+def padding_samples(n_samples: int, w_m: int, cfg: MfccConfig, extra_windows: int = 0) -> int:
     """Zeros to append to ``n_samples`` of audio so that its last, partial code window completes
-    (0 when floor(n * 30 / 16000) is a multiple of w_m). The MFCC frames of the real audio are
-    unchanged: their windows see zeros past the end either way."""
+    (0 when floor(n * 30 / 16000) is a multiple of w_m), plus ``extra_windows`` whole windows
+    (a model's lookahead). The MFCC frames of the real audio are unchanged: their windows see
+    zeros past the end either way."""
     frames = num_frames(n_samples)
-    want = -(-frames // w_m) * w_m  # frames up to the end of the last window
+    want = (-(-frames // w_m) + extra_windows) * w_m  # frames up to the end of the last window
     if want == frames:
         return 0
     # The smallest total length with num_frames(total) >= want: frame want-1 must exist.
@@ -1006,24 +1093,29 @@ def generate_offline(
         with _VAD_LOCK:  # one shared detector session: one clip at a time
             probs = np.clip(vad_mod.speech_probabilities(x, backend), 0.0, 1.0).astype(np.float32)
     total = num_frames(x.shape[0])
-    pad = padding_samples(x.shape[0], meta.w_m, meta.features)
+    d = meta.lookahead_windows  # code n sees audio window n + d: d more windows of silence
+    pad = padding_samples(x.shape[0], meta.w_m, meta.features, extra_windows=d)
     feats = mfcc_frames(np.concatenate([x, np.zeros(pad, np.float32)]) if pad else x, meta.features)
     w_m = meta.w_m
     windows = -(-total // w_m)
+    audio = feats[: (windows + d) * w_m]  # the translator's input, d windows ahead
     feats = feats[: windows * w_m]  # (windows * w_m, F)
     rng = np.random.Generator(np.random.PCG64(int(seed)))
     state, dec_cache, face_cache = _zeros_state(meta)
     codes = np.empty(windows, np.int64)
-    prev = meta.bos
+    prev = meta.bos if temperature == 0 else int(rng.integers(meta.num_codes))  # as MotionEngine.reset
     steps = range(windows)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=windows, desc="generate", unit="window", leave=False)
+    for m in range(d):  # lookahead warm-up: the audio windows no code uses
+        state = runner.translator_warmup(audio[m * w_m : (m + 1) * w_m], state)
     for i in steps:
         cos, sin = rotary_cos_sin(i, meta.head_dim, meta.rotary_base)
-        logits, state = runner.translator_step(feats[i * w_m : (i + 1) * w_m], spk, prev, state, cos, sin)
+        window = audio[(i + d) * w_m : (i + d + 1) * w_m]
+        logits, state = runner.translator_step(window, spk, prev, state, cos, sin)
         prev = sample_code(logits, temperature, top_k, rng)
         codes[i] = prev
         if bar is not None:
