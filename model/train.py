@@ -7,6 +7,10 @@
    p = time-average of the softmax-weighted codebook features of the logits, p+ = time-average
    of the ground-truth code vectors, negatives from a ``FeatureQueue`` that never offers a row
    its own take (clip id = take). The queue is per process and starts empty on ``--resume``.
+   Optionally (``translator.*`` keys, see ``TranslatorTrain``): previous-code inputs replaced
+   by random codes, its own longer windows with cold warm-up codes out of the loss, and the
+   retention state carried across consecutive windows (``TakeWalkSampler``). Validation is
+   teacher-forced and free-running (``free_running_metrics``).
 3. ``face``: the face generator, MFCC causal encoder or frozen wav2vec2.
 
 Distributed: under ``torchrun`` (``WORLD_SIZE`` > 1) each process joins a process group (gloo on
@@ -56,12 +60,23 @@ from speechact.model.errors import InputError
 from speechact.model.face import FaceGenerator
 from speechact.model.features import mfcc_frames
 from speechact.model.gp import PointsToSMPLX
-from speechact.model.losses import face_loss, gp_loss, reconstruction_loss
+from speechact.model.losses import (
+    PART_NAMES,
+    boundary_frames,
+    excess_acceleration_loss,
+    face_loss,
+    gp_loss,
+    part_point_weights,
+    point_parts,
+    reconstruction_loss,
+)
+from speechact.model.metrics import HEAD_ARM_JOINTS
 from speechact.model.train_config import STAGES, Recipe, first_difference, load_recipe, recipe_from_dict
 from speechact.model.translator import (
     FeatureQueue,
     Translator,
     contrastive_loss,
+    replace_codes,
     shift_codes,
     soft_code_features,
 )
@@ -172,18 +187,27 @@ def scan_data(data_dir: str | Path, recipe: Recipe) -> StageData:
     return StageData(Path(data_dir), train, val, speaker_table(takes))
 
 
-def check_windows(recipe: Recipe, data: StageData, w_m: int, num_codes: int | None, stage: str) -> None:
-    """Config against data, before anything is built: names the key that does not fit."""
+def check_windows(
+    recipe: Recipe,
+    data: StageData,
+    w_m: int,
+    num_codes: int | None,
+    stage: str,
+    window: tuple[str, int] | None = None,
+) -> None:
+    """Config against data, before anything is built: names the key that does not fit.
+
+    window: (key, frames) of the stage's own window when it has one (default data.window_frames).
+    """
     d = recipe.data
-    if d.window_frames % w_m:
-        raise InputError(
-            f"{recipe.source}: data.window_frames = {d.window_frames} is not a multiple of vqvae.w_m = {w_m}"
-        )
+    key, frames = window or ("data.window_frames", d.window_frames)
+    if frames % w_m:
+        raise InputError(f"{recipe.source}: {key} = {frames} is not a multiple of vqvae.w_m = {w_m}")
     lengths = [_take_frames(t) for t in data.train_takes]
     longest = max(lengths)
-    if d.window_frames > longest:
+    if frames > longest:
         raise InputError(
-            f"{recipe.source}: data.window_frames = {d.window_frames} is longer than the longest training "
+            f"{recipe.source}: {key} = {frames} is longer than the longest training "
             f"take ({longest} frames in {data.data_dir})"
         )
     if num_codes is not None:
@@ -203,6 +227,61 @@ def check_batch(recipe: Recipe, stage: str, num_windows: int, world: int) -> Non
             + (f" x {world} processes" if world > 1 else "")
             + f" is more than the {num_windows} training windows of the data"
         )
+
+
+class TakeWalkSampler:
+    """Batches for training with the retention state carried across windows (``carry_state``).
+
+    Each epoch (seeded by ``seed`` and the epoch) the clips are put in a random order, each cut
+    into back-to-back windows on a grid with a random offset (multiple of the dataset's stride),
+    and the resulting sequence of windows, rotated by a random amount, is split into
+    ``batch_size * world`` equal lanes: batch row b of rank r walks lane ``r * batch_size + b``
+    window after window, so consecutive steps see consecutive windows of the same take (except
+    where a lane passes from one clip to the next). Every rank has the same number of batches.
+    """
+
+    def __init__(self, windows: Beat2Windows, batch_size: int, world: int, rank: int, seed: int) -> None:
+        self.batch_size, self.world, self.rank, self.seed = int(batch_size), int(world), int(rank), int(seed)
+        self.window, self.stride = windows.window_frames, windows.stride_frames
+        self._item = {cs: i for i, cs in enumerate(windows.starts)}
+        self._lengths = [c["poses"].shape[0] for c in windows.clips]
+        self.epoch = 0
+        if len(self) < 1:
+            raise InputError(
+                f"translator.carry_state: {len(self._sequence(0))} back-to-back windows of {self.window} "
+                f"frames do not give each of the batch_size x processes = {self.batch_size * self.world} "
+                "batch rows a window: use shorter windows or a smaller batch"
+            )
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def _sequence(self, epoch: int, rng: np.random.Generator | None = None) -> list[int]:
+        rng = rng or np.random.default_rng([self.seed, epoch])
+        offset = int(rng.integers(0, max(1, self.window // self.stride))) * self.stride
+        seq = []
+        for ci in rng.permutation(len(self._lengths)):
+            starts = range(offset, self._lengths[ci] - self.window + 1, self.window)
+            seq += [self._item[(int(ci), s)] for s in starts if (int(ci), s) in self._item]
+        return seq
+
+    def _lanes(self) -> list[list[int]]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        seq = self._sequence(self.epoch, rng)
+        shift = int(rng.integers(0, max(1, len(seq))))
+        seq = seq[shift:] + seq[:shift]
+        n = len(seq) // (self.batch_size * self.world)
+        first = self.rank * self.batch_size
+        return [seq[(first + b) * n : (first + b + 1) * n] for b in range(self.batch_size)]
+
+    def __len__(self) -> int:
+        return len(self._sequence(self.epoch)) // (self.batch_size * self.world)
+
+    def __iter__(self):
+        lanes = self._lanes()
+        steps = min(len(lane) for lane in lanes)
+        for t in range(steps):
+            yield [lane[t] for lane in lanes]
 
 
 def _to(batch: dict, device: torch.device) -> dict:
@@ -230,6 +309,10 @@ class _Stage:
 
     def after_step(self, metrics: dict[str, float]) -> None:
         pass
+
+    def batch_sampler(self, world: Dist, seed: int):
+        """A batch sampler with ``set_epoch`` replacing the default shuffling, or None."""
+        return None
 
     def validate(self) -> dict[str, float]:
         raise NotImplementedError
@@ -269,14 +352,37 @@ class VQVAEStage(_Stage):
             super().__init__()
             self.vq, self.gp, self.t = vq, gp, t
 
+        # point_weights: (P,) per-point loss weights from the parts, or None (plain mean).
+        point_weights: torch.Tensor | None = None
+
         def forward(self, points, poses, trans):
+            t, w = self.t, self.point_weights
             out = self.vq(points)
-            rec = reconstruction_loss(out["recon"], points, self.t.alpha_vel, self.t.alpha_acc)
-            g = gp_loss(self.gp(out["recon"].detach()), poses, trans, self.t.gp_trans_weight)
-            total = rec["rec"] + self.t.vq_weight * out["vq_loss"] + self.t.gp_weight * g["gp"]
+            rec = reconstruction_loss(
+                out["recon"],
+                points,
+                t.alpha_vel,
+                t.alpha_acc,
+                point_weights=w,
+                boundary_acc_weight=t.boundary_acc_weight,
+                boundary_excess_weight=t.boundary_excess_weight,
+                w_m=self.vq.cfg.w_m,
+            )
+            g = gp_loss(self.gp(out["recon"].detach()), poses, trans, t.gp_trans_weight, t.gp_acc_weight)
+            total = rec["rec"] + t.vq_weight * out["vq_loss"] + t.gp_weight * g["gp"]
+            parts = {"rec": rec["rec"], "pts": rec["points"]}
+            if t.random_code_prob > 0:
+                # The transitions the translator makes at run time: some codes replaced by random
+                # ones; the decoder must not accelerate harder than the real motion there.
+                codes = out["codes"]
+                swap = torch.rand(codes.shape, device=codes.device) < t.random_code_prob
+                rnd = torch.randint(0, self.vq.cfg.num_codes, codes.shape, device=codes.device)
+                pert = self.vq.decode(self.vq.embed(torch.where(swap, rnd, codes)).detach())
+                smooth = excess_acceleration_loss(pert, points, w)
+                total = total + t.random_code_weight * smooth
+                parts["smooth"] = smooth
             return total, {
-                "rec": rec["rec"],
-                "pts": rec["points"],
+                **parts,
                 "vq": out["vq_loss"],
                 "gp": g["gp"],
                 "ppl": torch.tensor(out["perplexity"], device=points.device),
@@ -312,6 +418,19 @@ class VQVAEStage(_Stage):
         self.vq, self.gp = vq.to(world.device), gp.to(world.device)
         self.net = self.Net(self.vq, self.gp, self.t)
         self.device = world.device
+        self.parts = torch.from_numpy(point_parts(body, self.point_set)).to(world.device)  # (P,)
+        weights = part_point_weights(
+            self.parts.cpu().numpy(),
+            self.t.points_body_weight,
+            self.t.points_hands_weight,
+            self.t.points_face_weight,
+        )
+        if weights is not None:
+            self.net.point_weights = torch.from_numpy(weights).to(world.device)
+        k = len(self.point_set.indices)
+        self.watch = torch.tensor(  # the head, elbow and wrist keypoints (metrics.HEAD_ARM_JOINTS)
+            [k + self.point_set.keypoints.index(n) for n in HEAD_ARM_JOINTS], device=world.device
+        )
 
     def modules(self):
         return {"vqvae": self.vq, "gp": self.gp}
@@ -322,10 +441,29 @@ class VQVAEStage(_Stage):
     def after_step(self, metrics):
         self.vq.quantizer.restart_dead_codes()
 
+    def _smoothness(self, recon: torch.Tensor, real: torch.Tensor, random: torch.Tensor) -> dict[str, float]:
+        """Head / elbow / wrist keypoints: mean |acceleration| of the reconstruction and of random
+        codes over the real motion's, and the reconstruction's boundary / inside ratio."""
+
+        def acc(x):  # (1, T, P, 3) -> (T-2, 5) |second difference|
+            x = x[0, :, self.watch]
+            return (x[2:] - 2.0 * x[1:-1] + x[:-2]).norm(dim=-1)
+
+        a_real, a_rec, a_rnd = acc(real), acc(recon), acc(random)
+        at = boundary_frames(recon.shape[1], self.vq.cfg.w_m, recon.device)
+        base = float(a_real.mean()) or 1.0
+        return {
+            "val_acc_ratio": float(a_rec.mean()) / base,
+            "val_boundary_acc_ratio": float(a_rec[at].mean() / a_rec[~at].mean().clamp(min=1e-12)),
+            "val_random_acc_ratio": float(a_rnd.mean()) / base,
+            "val_random_boundary_acc_ratio": float(a_rnd[at].mean() / a_rnd[~at].mean().clamp(min=1e-12)),
+        }
+
     @torch.no_grad()
     def validate(self):
         out = []
         w_m = self.vq.cfg.w_m
+        gen = torch.Generator().manual_seed(self.recipe.seed)  # the same random codes every time
         for clip in self.val_clips:
             n = min(clip["points"].shape[0], self.t.val_max_frames) // w_m * w_m
             pts = _crop(clip, "points", n).to(self.device)
@@ -338,9 +476,16 @@ class VQVAEStage(_Stage):
             )
             counts = torch.bincount(codes.reshape(-1), minlength=self.vq.cfg.num_codes).float()
             p = counts / counts.sum()
+            rnd = torch.randint(0, self.vq.cfg.num_codes, codes.shape, generator=gen).to(self.device)
             out.append(
                 {
                     "val_points_l1_m": float(F.l1_loss(recon, pts)),
+                    **{
+                        f"val_{name}_l1_m": float((recon - pts)[:, :, self.parts == i].abs().mean())
+                        for i, name in enumerate(PART_NAMES)
+                        if bool((self.parts == i).any())
+                    },
+                    **self._smoothness(recon, pts, self.vq.decode_codes(rnd)),
                     "val_gp_rot6d_l1": float(g["rot"]),
                     "val_gp_height_l1_m": float(g["height"]),
                     "val_codes_used": float((counts > 0).sum()),
@@ -362,6 +507,60 @@ class VQVAEStage(_Stage):
         }
 
 
+def _repeat_stats(codes: torch.Tensor, w_m: int) -> tuple[float, float]:
+    """codes (N,): (fraction of windows whose code repeats the previous one, longest run in s)."""
+    c = codes.cpu().numpy()
+    same = c[1:] == c[:-1]
+    longest = run = 1
+    for s in same:
+        run = run + 1 if s else 1
+        longest = max(longest, run)
+    return float(same.mean()) if same.size else 0.0, longest * w_m / layout.MOTION_FPS
+
+
+@torch.no_grad()
+def free_running_metrics(
+    tr: Translator, vq: VQVAE, mfcc: torch.Tensor, speaker: torch.Tensor, codes: torch.Tensor, points
+) -> dict[str, float]:
+    """The translator run on its own output (argmax, recurrent, from BOS, as the engine does) on
+    one clip: mfcc (1, T, F), speaker (1,), ground-truth codes (1, N), points (1, T, P, 3).
+
+    val_free_acc: its codes against the ground truth; val_free_repeat / val_gt_repeat: fraction
+    of windows whose code repeats the previous one (looping, freezing), free-running and in the
+    ground truth; val_free_hold_s: its longest run of one code; val_free_speed_ratio: mean point
+    speed of its decoded motion over that of the ground-truth motion (1 = as lively; << 1 frozen).
+    """
+    free = tr.generate(mfcc, speaker)
+    w_m = vq.cfg.w_m
+    rep_free, hold = _repeat_stats(free[0], w_m)
+    rep_gt, _ = _repeat_stats(codes[0], w_m)
+
+    def speed(p: torch.Tensor) -> float:
+        return float((p[:, 1:] - p[:, :-1]).norm(dim=-1).mean())
+
+    decoded = vq.decode_codes(free)
+    return {
+        "val_free_acc": float((free == codes).float().mean()),
+        "val_free_repeat": rep_free,
+        "val_gt_repeat": rep_gt,
+        "val_free_hold_s": hold,
+        "val_free_speed_ratio": speed(decoded) / max(speed(points[:, : decoded.shape[1]]), 1e-9),
+    }
+
+
+def _pick_rows(rows: torch.Tensor, a, b):
+    """Row i of stream state ``a`` where ``rows[i]``, else of ``b`` (a state is a tensor or a
+    tuple of tensors, batch first: the conv audio encoder adds its cache)."""
+    if isinstance(a, tuple | list):
+        return tuple(_pick_rows(rows, x, y) for x, y in zip(a, b))
+    return torch.where(rows.view(-1, *[1] * (a.dim() - 1)), a, b)
+
+
+def _detached(state):
+    """A stream state (tensor or tuple of tensors) cut from the graph (truncated backprop)."""
+    return tuple(_detached(x) for x in state) if isinstance(state, tuple | list) else state.detach()
+
+
 class TranslatorStage(_Stage):
     name = "translator"
 
@@ -378,26 +577,40 @@ class TranslatorStage(_Stage):
                     f"{recipe.source}: vqvae.{key} = {mine}, but the VQ-VAE checkpoint {self.vqvae_path} "
                     f"has {theirs}: the translator must use the codebook it will drive"
                 )
-        check_windows(recipe, data, vq.cfg.w_m, None, self.name)
+        d, t = recipe.data, self.t
+        window = ("translator.window_frames", t.window_frames) if t.window_frames else None
+        check_windows(recipe, data, vq.cfg.w_m, None, self.name, window)
+        frames = t.window_frames or d.window_frames
+        if t.warmup_codes >= frames // vq.cfg.w_m:
+            raise InputError(
+                f"{recipe.source}: translator.warmup_codes = {t.warmup_codes} leaves no code of a "
+                f"{frames}-frame window ({frames // vq.cfg.w_m} codes) in the loss"
+            )
+        stride = vq.cfg.w_m if t.carry_state else (t.stride_frames or d.stride_frames)
         for p in vq.parameters():
             p.requires_grad_(False)
         self.vq = vq.eval().to(world.device)
         self.point_set = point_set
-        d = recipe.data
-        feat = functools.partial(mfcc_frames, cfg=mc.features)
+        # the translator's own input features: the MFCC, plus the onset channel with translator.onset
+        feat = functools.partial(mfcc_frames, cfg=dataclasses.replace(mc.features, onset=mc.translator.onset))
+        if t.carry_state and mc.translator.lookahead_windows:
+            raise InputError(
+                f"{recipe.source}: translator.carry_state does not support translator.lookahead_windows > 0"
+            )
         kw = dict(
             point_set=point_set,
             cache_dir=out_dir / "cache",
             feature_fn=feat,
             speakers=data.speaker_ids,
         )
-        self.train_set = Beat2Windows(
-            data.train_takes, d.window_frames, d.stride_frames, mirror=d.mirror, **kw
-        )
+        self.train_set = Beat2Windows(data.train_takes, frames, stride, mirror=d.mirror, **kw)
         check_batch(recipe, self.name, len(self.train_set), world.world)
         vt = _val_takes(data, self.t)
         val = Beat2Windows(vt, vq.cfg.w_m, 1 << 30, **kw) if vt else None
         self.val_clips = val.clips if val else []
+        self._carry: dict | None = None  # carry_state: the last step's state, rows' next start, codes
+        self._carry_next: dict | None = None
+        self._position = 0  # carry_state: window index of the current chunk (all rows in step)
         cfg = dataclasses.replace(mc.translator, num_speakers=len(data.speakers))
         tr = Translator(cfg)
         mf = _strided(self.train_set.clips, "mfcc")
@@ -413,13 +626,56 @@ class TranslatorStage(_Stage):
     def modules(self):
         return {"translator": self.tr}
 
+    def batch_sampler(self, world, seed):
+        if not self.t.carry_state:
+            return None
+        return TakeWalkSampler(self.train_set, self.t.batch_size, world.world, world.rank, seed)
+
+    def _rows_continuing(self, batch: dict) -> torch.Tensor:
+        """carry_state: (B,) bool, True where row b's window directly follows its last one."""
+        b = len(batch["take"])
+        if self._carry is None:
+            return torch.zeros(b, dtype=torch.bool, device=self.device)
+        here = zip(batch["take"], batch["mirrored"].tolist(), batch["start_frame"].tolist())
+        return torch.tensor([k == n for k, n in zip(here, self._carry["next"])], device=self.device)
+
     def loss(self, net, batch):
         with torch.no_grad():
             codes, q = self.vq.quantize(batch["points"])  # (B, N), (B, N, D)
-        logits = net(batch["mfcc"], batch["speaker"], shift_codes(codes, self.tr.cfg.bos))  # (B, N, K)
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), codes.reshape(-1))
-        p = soft_code_features(logits, self.vq.codebook).mean(1)  # (B, D)
-        p_pos = q.mean(1)  # (B, D)
+        cfg, t = self.tr.cfg, self.t
+        if cfg.lookahead_windows:  # code n sees audio window n + d: the last d windows have no code
+            keep_n = codes.shape[1] - cfg.lookahead_windows
+            codes, q = codes[:, :keep_n], q[:, :keep_n]
+        b, n = codes.shape
+        prev = shift_codes(codes, cfg.bos)
+        if t.carry_state:
+            cont = self._rows_continuing(batch)
+            state = self.tr.init_state(b, device=self.device)
+            if cont.any():
+                state = _pick_rows(cont, self._carry["state"], state)
+                prev[:, 0] = torch.where(cont, self._carry["last"], prev[:, 0])
+        prev = replace_codes(prev, t.prev_code_replace, cfg.num_codes)
+        if t.carry_state:
+            logits, new_state = net(batch["mfcc"], batch["speaker"], prev, state, self._position)
+            starts = batch["start_frame"].tolist()
+            self._carry_next = {
+                "state": _detached(new_state),
+                "last": codes[:, -1],
+                "next": [
+                    (k, m, s + self.train_set.window_frames)
+                    for k, m, s in zip(batch["take"], batch["mirrored"].tolist(), starts)
+                ],
+            }
+        else:
+            cont = torch.zeros(b, dtype=torch.bool, device=self.device)
+            logits = net(batch["mfcc"], batch["speaker"], prev)  # (B, N, K)
+        # the warm-up codes of rows that started from a zero state are left out of the loss
+        keep = torch.ones(b, n, dtype=torch.bool, device=self.device)
+        keep[~cont, : t.warmup_codes] = False
+        ce = F.cross_entropy(logits[keep], codes[keep])
+        w = (keep.to(logits.dtype) / keep.sum(1, keepdim=True)).unsqueeze(-1)  # (B, N, 1)
+        p = (soft_code_features(logits, self.vq.codebook) * w).sum(1)  # (B, D)
+        p_pos = (q * w).sum(1)  # (B, D)
         clips = torch.tensor([self.clip_index[n] for n in batch["take"]], device=self.device)
         speakers = batch["speaker"]
         if len(self.queue):
@@ -428,27 +684,37 @@ class TranslatorStage(_Stage):
         else:
             con = torch.zeros((), device=self.device)
         self._pending = (p.detach(), clips, speakers)
-        acc = (logits.argmax(-1) == codes).float().mean()
+        acc = (logits.argmax(-1) == codes)[keep].float().mean()
         return ce + self.t.contrastive_weight * con, {"ce": ce, "con": con, "acc": acc}
 
     def after_step(self, metrics):
         if self._pending is not None:
             self.queue.push(*self._pending)  # after the loss: a batch never sees itself
             self._pending = None
+        if self._carry_next is not None:
+            self._carry, self._carry_next = self._carry_next, None
+            self._position += self.train_set.window_frames // self.vq.cfg.w_m
 
     @torch.no_grad()
     def validate(self):
+        """Teacher-forced (``val_ce``, ``val_acc``) and free-running, as the engine runs: the
+        translator's own argmax codes fed back in recurrent mode from BOS (``val_free_*``, see
+        ``free_running_metrics``)."""
         out = []
         w_m = self.vq.cfg.w_m
         for clip in self.val_clips:
             n = min(clip["points"].shape[0], clip["mfcc"].shape[0], self.t.val_max_frames) // w_m * w_m
-            codes, _ = self.vq.quantize(_crop(clip, "points", n).to(self.device))
+            points = _crop(clip, "points", n).to(self.device)
+            codes, _ = self.vq.quantize(points)
+            codes = codes[:, : codes.shape[1] - self.tr.cfg.lookahead_windows]  # lookahead: N - d codes
             spk = torch.tensor([clip["speaker"]], device=self.device)
-            logits = self.tr(_crop(clip, "mfcc", n).to(self.device), spk, shift_codes(codes, self.tr.cfg.bos))
+            mfcc = _crop(clip, "mfcc", n).to(self.device)
+            logits = self.tr(mfcc, spk, shift_codes(codes, self.tr.cfg.bos))
             out.append(
                 {
                     "val_ce": float(F.cross_entropy(logits.reshape(-1, logits.shape[-1]), codes.reshape(-1))),
                     "val_acc": float((logits.argmax(-1) == codes).float().mean()),
+                    **free_running_metrics(self.tr, self.vq, mfcc, spk, codes, points),
                 }
             )
         return _mean_dicts(out)
@@ -556,7 +822,9 @@ def _resolve_recipe(
 
 
 def _check_resume(recipe: Recipe, blob: dict, stage: str) -> None:
-    old = dict(blob["config"]["recipe"])
+    # through the recipe builder, so keys added since the checkpoint was written take their
+    # defaults (the behaviour it was trained with) instead of counting as changed
+    old = recipe_from_dict(blob["config"]["recipe"], source=blob["path"]).to_dict()
     new = recipe.to_dict()
     old[stage] = {k: v for k, v in old[stage].items() if k != "max_steps"}
     new[stage] = {k: v for k, v in new[stage].items() if k != "max_steps"}
@@ -677,15 +945,25 @@ def _train(stage, recipe, data_dir, out_dir, world, blob, vqvae, wav2vec2, progr
         else None
     )
     gen = torch.Generator().manual_seed(recipe.seed)
-    loader = DataLoader(
-        st.train_set, t_cfg.batch_size, shuffle=sampler is None, sampler=sampler, generator=gen, num_workers=0
-    )
+    walk = st.batch_sampler(world, recipe.seed)
+    if walk is not None:
+        sampler = walk
+        loader = DataLoader(st.train_set, batch_sampler=walk, num_workers=0)
+    else:
+        loader = DataLoader(
+            st.train_set,
+            t_cfg.batch_size,
+            shuffle=sampler is None,
+            sampler=sampler,
+            generator=gen,
+            num_workers=0,
+        )
     path = out_dir / f"{stage}.pt"
     config = st.config()
     if world.main:
         n_train = sum(p.numel() for p in params)
         print(
-            f"[{stage}] {len(st.train_set)} windows of {recipe.data.window_frames} frames from "
+            f"[{stage}] {len(st.train_set)} windows of {st.train_set.window_frames} frames from "
             f"{len(data.train_takes)} takes ({len(data.speakers)} speaker(s)), {len(st.val_clips)} held-out "
             f"clips; {n_train / 1e6:.2f} M trained parameters; {world.world} process(es) on {world.device}; "
             f"recipe {recipe.source}; steps {step} -> {t_cfg.max_steps}; checkpoint {path}",

@@ -166,6 +166,11 @@ def model_config_from_dict(d: Any, source: str) -> ModelConfig:
             raise InputError(f"{source}: unknown key {key!r} (allowed: {', '.join(MODEL_KEYS)})")
     points = build(PointsConfig, d.get("points"), source, "points")
     features = MfccConfig.from_dict(d.get("features") or {}, source=f"{source}: features")
+    if features.onset:
+        raise InputError(
+            f"{source}: features.onset is set by translator.onset (the face takes the MFCC alone); "
+            "remove it from features"
+        )
     vq = build(VQVAEConfig, d.get("vqvae"), source, "vqvae", {"num_points": points.num_points})
     gp = build(GPConfig, d.get("gp"), source, "gp", {"num_points": points.num_points})
     tr = d.get("translator") or {}
@@ -233,7 +238,18 @@ class StageTrain:
 @dataclass(frozen=True)
 class VQVAETrain(StageTrain):
     """L = L_rec(alpha_vel, alpha_acc) + vq_weight L_vq + gp_weight L_GP (G_P on decoded points,
-    detached from the VQ-VAE; ``gp_trans_weight`` weighs its root-height term)."""
+    detached from the VQ-VAE; ``gp_trans_weight`` weighs its root-height term).
+
+    Smoothness and parts (``speechact.model.losses``; the defaults are the original recipe):
+    ``alpha_vel`` / ``alpha_acc`` weigh L1 on point velocities / accelerations in m/frame and
+    m/frame^2; ``boundary_acc_weight`` adds L1 on the accelerations that straddle code-window
+    boundaries, ``boundary_excess_weight`` the excess-acceleration term there; with
+    ``random_code_prob`` > 0 each step also decodes the batch's codes with that fraction replaced
+    by uniform random codes and adds ``random_code_weight`` times the excess-acceleration term
+    (accelerating harder than the real motion there); the
+    ``points_*_weight`` keys weigh the L_rec terms of body, hand and face-region points;
+    ``gp_acc_weight`` weighs L1 on the second frame differences of G_P's 6D rotations.
+    """
 
     STAGE = "vqvae"
     alpha_vel: float = 1.0
@@ -241,23 +257,71 @@ class VQVAETrain(StageTrain):
     vq_weight: float = 1.0
     gp_weight: float = 1.0
     gp_trans_weight: float = 1.0
+    gp_acc_weight: float = 0.0
+    boundary_acc_weight: float = 0.0
+    boundary_excess_weight: float = 0.0
+    random_code_prob: float = 0.0
+    random_code_weight: float = 1.0
+    points_body_weight: float = 1.0
+    points_hands_weight: float = 1.0
+    points_face_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for key in (
+            "alpha_vel", "alpha_acc", "vq_weight", "gp_weight", "gp_trans_weight",
+            "gp_acc_weight", "boundary_acc_weight", "boundary_excess_weight", "random_code_weight",
+        ):  # fmt: skip
+            if getattr(self, key) < 0:
+                raise InputError(f"vqvae.{key} must be >= 0, got {getattr(self, key)}")
+        if not 0.0 <= self.random_code_prob <= 1.0:
+            raise InputError(f"vqvae.random_code_prob must be in [0, 1], got {self.random_code_prob}")
+        parts = (self.points_body_weight, self.points_hands_weight, self.points_face_weight)
+        if min(parts) < 0 or max(parts) <= 0:
+            raise InputError(
+                f"vqvae.points_body_weight, points_hands_weight, points_face_weight must be >= 0 "
+                f"and not all 0, got {parts}"
+            )
 
 
 @dataclass(frozen=True)
 class TranslatorTrain(StageTrain):
     """L = cross-entropy + contrastive_weight * Eq. 5 (queue of ``queue_size`` features,
-    temperature ``tau``; ``exclude_same_speaker`` also drops the row's speaker from its negatives)."""
+    temperature ``tau``; ``exclude_same_speaker`` also drops the row's speaker from its negatives).
+
+    Exposure bias: ``prev_code_replace`` is the fraction of previous-code inputs replaced by
+    uniformly random codes in training (0 = teacher forcing, plus the model's own
+    ``prev_code_dropout`` to BOS).
+    Warm-state training: ``window_frames`` / ``stride_frames`` replace ``data.window_frames`` /
+    ``data.stride_frames`` for this stage (0 = the data's); the first ``warmup_codes`` codes of a
+    window that starts from a zero retention state are left out of the loss; ``carry_state``
+    walks each batch row through consecutive windows of one take (a random grid offset per
+    epoch; the stride is then the window) and carries the retention state from one step to the
+    next, detached, so only a row's first window of a take starts cold.
+    """
 
     STAGE = "translator"
     contrastive_weight: float = 0.1
     queue_size: int = 1024
     tau: float = 0.7
     exclude_same_speaker: bool = False
+    prev_code_replace: float = 0.0
+    window_frames: int = 0
+    stride_frames: int = 0
+    warmup_codes: int = 0
+    carry_state: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.queue_size < 1 or not self.tau > 0 or self.contrastive_weight < 0:
             raise InputError("translator.queue_size must be >= 1, tau > 0, contrastive_weight >= 0")
+        if not 0.0 <= self.prev_code_replace < 1.0:
+            raise InputError(
+                f"translator.prev_code_replace must be in [0, 1) (a fraction), got {self.prev_code_replace}"
+            )
+        for key in ("window_frames", "stride_frames", "warmup_codes"):
+            if getattr(self, key) < 0:
+                raise InputError(f"translator.{key} must be >= 0 (0 = default), got {getattr(self, key)}")
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,9 @@ translator:
   queue_size: 1024
   tau: 0.7
   exclude_same_speaker: false   # one speaker in the shipped data
+  prev_code_replace: 0.5    # half the previous-code inputs random (exposure bias; the authors' 0.5)
+  window_frames: 256        # 64 codes, longer than the decoder's 76-frame receptive field
+  warmup_codes: 16          # the first 16 codes (2.1 s) of a cold window are not in the loss
 face:
   lr: 1.0e-4
   batch_size: 16

@@ -23,6 +23,8 @@ translator:
   val_clips: 2
   val_max_frames: 120
   queue_size: 64
+  prev_code_replace: 0.5    # exercise the exposure-bias and warm-up paths
+  warmup_codes: 2
 face:
   lr: 2.0e-3
   batch_size: 8

@@ -3,7 +3,9 @@ with their configs, resume, and configs that do not fit the data."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -280,3 +282,165 @@ def test_stage_settings_reach_the_checkpoint_numerically(trained):
     blob = ckpt.load_checkpoint(trained["run"], "translator")
     mean = blob["model"]["translator"]["mfcc_mean"].numpy()
     assert np.abs(mean).max() > 1.0  # MFCC c0 is in dB-like units, far from the identity default
+
+
+# --- exposure bias and warm-state training --------------------------------------------------
+
+
+def test_translator_validates_free_running_beside_teacher_forcing(trained):
+    last = trained["last"]["translator"]
+    for key in ("val_free_acc", "val_free_repeat", "val_gt_repeat"):
+        assert 0.0 <= last[key] <= 1.0, key
+    assert last["val_free_hold_s"] >= 4 / 30  # one window at least
+    assert last["val_free_speed_ratio"] > 0.0
+
+
+class _Windows:
+    """What TakeWalkSampler reads of a Beat2Windows: clips, window, stride, starts."""
+
+    def __init__(self, lengths, window, stride):
+        self.window_frames, self.stride_frames = window, stride
+        self.clips = [{"poses": np.zeros((n, 1))} for n in lengths]
+        self.starts = [(c, s) for c, n in enumerate(lengths) for s in range(0, n - window + 1, stride)]
+
+
+def test_take_walk_sampler_gives_each_row_consecutive_windows_and_ranks_disjoint_lanes():
+    from speechact.model.train import TakeWalkSampler
+
+    ds = _Windows([700, 530, 900, 260], window=64, stride=4)
+    ranks = [TakeWalkSampler(ds, 3, 2, r, seed=1) for r in range(2)]
+    batches = [list(s) for s in ranks]
+    assert len(batches[0]) == len(batches[1]) == len(ranks[0]) >= 4
+    seen = [i for b in batches for batch in b for i in batch]
+    assert len(seen) == len(set(seen))  # no window twice in an epoch, over both ranks
+    jumps = 0
+    for rows in batches:
+        for b in range(3):
+            lane = [ds.starts[batch[b]] for batch in rows]
+            for (c0, s0), (c1, s1) in zip(lane, lane[1:]):
+                jumps += not (c1 == c0 and s1 == s0 + 64)
+    assert jumps <= 6  # a lane leaves a clip at most a few times; otherwise window after window
+    assert batches[0] == list(TakeWalkSampler(ds, 3, 2, 0, seed=1))  # reproducible from the seed
+    ranks[0].set_epoch(1)
+    assert list(ranks[0]) != batches[0]  # another order and grid offset each epoch
+    with pytest.raises(InputError, match="carry_state"):
+        TakeWalkSampler(_Windows([128], 64, 4), 4, 1, 0, seed=0)
+
+
+def _warm_recipe(tmp_path, **translator) -> Path:
+    recipe = yaml.safe_load(yaml.safe_dump(OVERFIT))
+    recipe["translator"].update(batch_size=2, **translator)
+    return write_recipe(tmp_path / "warm.yaml", recipe)
+
+
+def test_translator_carries_the_retention_state_across_consecutive_windows(trained, tmp_path):
+    """carry_state: a row whose window follows its last one starts from the state that window
+    left (and from its last code), and only cold rows lose their warm-up codes from the loss."""
+    from speechact.model.train import Dist, TranslatorStage, _to, scan_data
+    from speechact.model.train_config import load_recipe
+
+    recipe = load_recipe(
+        _warm_recipe(tmp_path, window_frames=64, warmup_codes=4, carry_state=True, prev_code_replace=0.5)
+    )
+    data = scan_data(trained["data"], recipe)
+    world = Dist(0, 1, torch.device("cpu"), False)
+    st = TranslatorStage(recipe, data, world, tmp_path / "run", trained["run"])
+    walk = st.batch_sampler(world, recipe.seed)
+    items = [_to(torch.utils.data.default_collate([st.train_set[i] for i in b]), world.device) for b in walk]
+    assert len(items) >= 2
+    st.net.train()
+    torch.manual_seed(0)
+    st.loss(st.net, items[0])
+    st.after_step({})
+    cont = st._rows_continuing(items[1])
+    assert cont.any()
+    carried = st._carry["state"]
+    assert carried.abs().sum() > 0
+    st.net.eval()  # no dropout: compare the warm loss with the same batch from a cold state
+
+    def loss() -> float:
+        torch.manual_seed(1)  # the same previous-code replacement each time
+        with torch.no_grad():
+            return float(st.loss(st.net, items[1])[0])
+
+    warm = loss()
+    st._carry = None
+    cold = loss()
+    assert abs(warm - cold) > 1e-4
+    st.t = dataclasses.replace(st.t, warmup_codes=0)  # the cold rows' first 4 codes count again
+    assert abs(loss() - cold) > 1e-4
+
+
+def test_translator_trains_on_long_windows_with_warm_up_and_carried_state(trained, tmp_path):
+    recipe = _warm_recipe(tmp_path, window_frames=64, warmup_codes=4, carry_state=True, prev_code_replace=0.5)
+    out = tmp_path / "run"
+    train_stage(
+        "translator", trained["data"], out, config=recipe, vqvae=trained["run"], max_steps=3, progress=False
+    )
+    blob = ckpt.load_checkpoint(out, "translator")
+    t = blob["config"]["recipe"]["translator"]
+    assert (t["window_frames"], t["warmup_codes"], t["carry_state"], t["prev_code_replace"]) == (
+        64,
+        4,
+        True,
+        0.5,
+    )
+    assert blob["step"] == 3 and np.isfinite(blob["metrics"]["train_ce"])
+    train_stage(
+        "translator", trained["data"], out, resume=True, vqvae=trained["run"], max_steps=4, progress=False
+    )
+    assert ckpt.load_checkpoint(out, "translator")["step"] == 4
+
+
+def test_a_checkpoint_from_before_the_new_keys_resumes(trained, tmp_path):
+    """Recipes stored without prev_code_replace / window_frames / ... resume with the defaults."""
+    out = tmp_path / "run"
+    shutil.copytree(trained["run"], out, ignore=shutil.ignore_patterns("cache"))
+    path = out / "translator.pt"
+    blob = torch.load(path, weights_only=True)
+    for key in ("prev_code_replace", "window_frames", "stride_frames", "warmup_codes", "carry_state"):
+        del blob["config"]["recipe"]["translator"][key]
+    torch.save(blob, path)
+    train_stage(
+        "translator", trained["data"], out, resume=True, max_steps=STEPS["translator"] + 1, progress=False
+    )
+    assert ckpt.load_checkpoint(out, "translator")["step"] == STEPS["translator"] + 1
+
+
+@pytest.mark.parametrize(
+    ("changes", "key"),
+    [
+        ({"prev_code_replace": 1.0}, "translator.prev_code_replace must be in [0, 1)"),
+        ({"warmup_codes": 8}, "translator.warmup_codes = 8 leaves no code"),
+        ({"window_frames": 30}, "translator.window_frames = 30 is not a multiple of vqvae.w_m"),
+        ({"window_frames": 400}, "translator.window_frames = 400 is longer than the longest"),
+        ({"warmup_codes": -1}, "translator.warmup_codes must be >= 0"),
+        ({"carry_state": "yes"}, "translator.carry_state: expected true or false"),
+    ],
+)
+def test_bad_warm_state_settings_fail_naming_the_key(trained, tmp_path, changes, key):
+    with pytest.raises(InputError, match=re.escape(key)):
+        train_stage("translator", trained["data"], tmp_path / "run", config=_warm_recipe(tmp_path, **changes),
+                    vqvae=trained["run"], progress=False)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_two_cpu_processes_train_the_translator_with_carried_state(tmp_path, data_dir):
+    """DDP (gloo): the state-carrying forward goes through DDP, every rank walks its own lanes
+    and both end with the same weights."""
+    import os
+
+    recipe = _warm_recipe(tmp_path, warmup_codes=2, carry_state=True, prev_code_replace=0.5)
+    out = tmp_path / "run"
+    train_stage("vqvae", data_dir, out, config=recipe, max_steps=1, progress=False)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "speechact.driver.cli", "train", "translator", "--data", str(data_dir), "--out", str(out),
+           "--config", str(recipe), "--max-steps", "4", "--no-progress"]  # fmt: skip
+    r = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1")
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]
+    blob = ckpt.load_checkpoint(out, "translator")
+    hashes = blob["ddp"]["param_sha256"]
+    assert blob["step"] == 4 and blob["ddp"]["world_size"] == 2 and hashes[0] == hashes[1]
+    assert hashes[0] == ckpt.state_sha256(blob["model"])
