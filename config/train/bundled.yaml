@@ -23,6 +23,8 @@ vqvae:
   vq_weight: 1.0
   gp_weight: 1.0
   gp_trans_weight: 1.0
+  boundary_acc_weight: 5.0    # no jumps where one code window meets the next (issue #11)
+  points_hands_weight: 4.0    # the ~10 hand points count for something (issue #16)
 translator:
   lr: 3.0e-4
   batch_size: 16
@@ -36,6 +38,9 @@ translator:
   queue_size: 1024
   tau: 0.7
   exclude_same_speaker: false   # one speaker in the shipped data
+  prev_code_replace: 0.5      # half the previous-code inputs random: no leaning on teacher forcing
+  window_frames: 256          # longer than the decoder's 76-frame receptive field
+  warmup_codes: 16            # the first 16 codes (2.1 s) of a cold window are not in the loss
 face:
   lr: 3.0e-4
   batch_size: 16
