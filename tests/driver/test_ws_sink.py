@@ -122,7 +122,9 @@ def test_stream_command_serves_hello_and_frames_matching_the_recording():
 
 def test_twenty_clients_one_never_reads(sink, frames):
     """19 readers get every frame; the stalled one drops frames; the engine is never held up."""
-    n_frames, rate_hz = 240, 100.0  # paced 3.3x faster than live
+    # Paced 2x faster than live: a reader's 30-frame queue then rides out a 0.5 s stall of this
+    # 2-core host (at 3.3x, 0.3 s hiccups on a loaded CI machine made readers drop frames).
+    n_frames, rate_hz = 240, 60.0
     write_s: list[float] = []
     late_s: list[float] = []
 
