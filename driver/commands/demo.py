@@ -13,6 +13,7 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+from speechact.driver.commands.options import add_expressiveness_argument
 from speechact.model.errors import InputError
 
 DEMO_SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"
@@ -74,14 +75,7 @@ def register(sub) -> None:
         help=f"viewer/WebSocket port on 127.0.0.1 (default {DEFAULT_PORT}, or any free port if it is taken)",
     )
     p.add_argument("--model", metavar="DIR", help="exported model directory (default: the bundled model)")
-    p.add_argument(
-        "--expressiveness",
-        type=float,
-        default=1.0,
-        metavar="X",
-        help="gesture size around the idle pose, timing unchanged: 0 = idle only, "
-        "0.5 = half-size gestures (small robots), 1 = default, up to 2",
-    )
+    add_expressiveness_argument(p)
     p.add_argument("--record", metavar="OUT.npz", default="speechact_demo.npz", help="recording path")
     p.add_argument("--stats-json", metavar="PATH", help="write the stream's stats as JSON")
     p.add_argument("--fast", action="store_true", help="do not pace a file in real time")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from speechact.driver.commands.options import add_expressiveness_argument
 from speechact.model.errors import InputError
 
 # Audio block pushed into the engine per step. The motion does not depend on it (the engine's
@@ -56,14 +57,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
-    p.add_argument(
-        "--expressiveness",
-        type=float,
-        default=1.0,
-        metavar="X",
-        help="gesture size around the idle pose, timing unchanged: 0 = idle only, "
-        "0.5 = half-size gestures (small robots), 1 = default, up to 2",
-    )
+    add_expressiveness_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from speechact.driver.commands.options import add_expressiveness_argument
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
 
@@ -43,14 +44,7 @@ def register(sub) -> None:
     m.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
     m.add_argument("--top-k", type=int, metavar="K", help="sample only among the K most likely codes")
     m.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
-    m.add_argument(
-        "--expressiveness",
-        type=float,
-        default=1.0,
-        metavar="X",
-        help="gesture size around the idle pose, timing unchanged: 0 = idle only, "
-        "0.5 = half-size gestures (small robots), 1 = default, up to 2",
-    )
+    add_expressiveness_argument(m)
     o = p.add_argument_group("output")
     o.add_argument(
         "--record",

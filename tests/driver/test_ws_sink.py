@@ -120,11 +120,21 @@ def test_stream_command_serves_hello_and_frames_matching_the_recording():
     assert "streamed 90 frames" in out
 
 
-def test_twenty_clients_one_never_reads(sink, frames):
+@pytest.fixture
+def roomy_sink():
+    """A sink whose per-client queue holds 0.9 s at this test's pace: the 19 readers share one
+    Python process (and its GIL) with the server, so a stall of a few hundred ms on a 2-core CI
+    host must not count as a slow reader; the stalled client still overflows it."""
+    s = WebSocketSink(port=0, announce=None, client_queue_frames=90)
+    s.open()
+    yield s
+    s.close()
+
+
+def test_twenty_clients_one_never_reads(roomy_sink, frames):
     """19 readers get every frame; the stalled one drops frames; the engine is never held up."""
-    # Paced 2x faster than live: a reader's 30-frame queue then rides out a 0.5 s stall of this
-    # 2-core host (at 3.3x, 0.3 s hiccups on a loaded CI machine made readers drop frames).
-    n_frames, rate_hz = 240, 60.0
+    sink = roomy_sink
+    n_frames, rate_hz = 300, 100.0  # paced 3.3x faster than live
     write_s: list[float] = []
     late_s: list[float] = []
 
