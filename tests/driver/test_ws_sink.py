@@ -188,9 +188,11 @@ def test_twenty_clients_one_never_reads(roomy_sink, frames):
     assert dropped[:-1] == [0] * 19, "a reading client lost frames"
     assert dropped[-1] > 0, "the stalled client was never throttled: the test did not stall it"
     # The engine never waited for the stalled client: no write blocked and no frame left late.
-    # (Bounds are loose on purpose; a blocking sink would be late by seconds.)
-    assert max(write_s) < 0.05
-    assert max(late_s) < 0.1
+    # Bounds are loose on purpose: a sink that waited on the stalled client would block until it
+    # read (never) or timed out (seconds); the GIL shared with 20 clients in this process has made
+    # a single write take ~0.1 s on a busy CI host. The cost itself is in benchmarks/ws_fanout.py.
+    assert max(write_s) < 0.5
+    assert max(late_s) < 1.0
 
 
 def test_token_required_and_checked():
