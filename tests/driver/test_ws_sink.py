@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import io
 import json
 import re
@@ -144,13 +145,19 @@ def test_readers_get_every_frame_while_one_client_never_reads(roomy_sink, frames
     late_s: list[float] = []
 
     def engine():
-        t0 = time.monotonic()
-        for i, f in enumerate(frames[:n_frames]):
-            due = t0 + i / rate_hz
+        # Frames leave at most rate_hz apart, like a live source: after a pause of the whole
+        # process (a full garbage collection late in a long test run stopped every thread for
+        # ~1 s in CI) the engine does not catch up in one burst, which overflowed every reader's
+        # queue at once.
+        last = None
+        for f in frames[:n_frames]:
+            due = time.monotonic() if last is None else last + 1.0 / rate_hz
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            late_s.append(time.monotonic() - due)
+            now = time.monotonic()
+            late_s.append(now - due)
+            last = max(due, now - 1.0 / rate_hz)
             w0 = time.perf_counter()
             sink.write(f)
             write_s.append(time.perf_counter() - w0)
@@ -176,6 +183,7 @@ def test_readers_get_every_frame_while_one_client_never_reads(roomy_sink, frames
             return out
 
         t = threading.Thread(target=engine, name="test-engine")
+        gc.collect()  # the heap of a whole test run: collect now, not in the middle of the stream
         t.start()
         try:
             results = await asyncio.gather(*(read_all(c) for c in readers))
