@@ -1,6 +1,6 @@
 """Extract the idle motion library (model/assets/idle/beat2_scott_quiet.npz) from the BEAT2 takes.
 
-    python3 scripts/extract_idle.py [--data /work/shared/data/beat2] [--out model/assets/idle]
+    python3 scripts/extract_idle.py --data BEAT2_TAKES_DIR [--out model/assets/idle]
 
 Reads the two BEAT2 takes with motion (``2_scott_0_1_1``, ``2_scott_0_2_2``: SMPL-X ``poses`` at
 30 fps and the 16 kHz speech), finds the stillest stretches of the speaker's body and writes them,
@@ -175,7 +175,9 @@ def write_npz_atomic(path: Path, **arrays) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", default="/work/shared/data/beat2", help="folder with the BEAT2 takes")
+    ap.add_argument(
+        "--data", required=True, metavar="DIR", help="folder with the takes 2_scott_0_1_1 and 2_scott_0_2_2"
+    )
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "model" / "assets" / "idle"))
     args = ap.parse_args(argv)
     data, out = Path(args.data), Path(args.out)

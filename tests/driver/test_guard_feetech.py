@@ -3,15 +3,11 @@ torque-off on every servo (Feetech servos have no bus watchdog of their own)."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-import time
-
 from speechact.driver.bus.guard import GuardTarget, _feetech_torque_off
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.sim.feetech_chain import chain_for_robot
 from tests.conftest import TAKE1
+from tests.fakes.killed_stream import kill_stream_and_wait_for_torque_off
 
 SO101 = example_robot_path("so101_follower")
 REC = str(TAKE1.with_suffix(".npz"))
@@ -20,30 +16,7 @@ REC = str(TAKE1.with_suffix(".npz"))
 def test_a_killed_feetech_stream_gets_torque_off_from_the_guard():
     robot = load_robot(SO101)
     with chain_for_robot(robot) as chain:
-        p = subprocess.Popen(
-            [sys.executable, "-m", "speechact.driver.cli", "stream", "--motion", REC,
-             "--robot", str(SO101), "--bus", f"feetech:{chain.path}", "--quiet"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
-        )  # fmt: skip
-        try:
-            deadline = time.monotonic() + 30
-            while not all(chain.torque().values()) and time.monotonic() < deadline:
-                time.sleep(0.05)  # torque goes on once the stream has opened the bus
-            assert all(chain.torque().values()) and p.poll() is None
-            time.sleep(0.3)
-            p.kill()
-            p.wait(timeout=10)
-            deadline = time.monotonic() + 5
-            while any(chain.torque().values()) and time.monotonic() < deadline:
-                time.sleep(0.02)
-            assert not any(chain.torque().values()), chain.torque()
-            err = p.stderr.read()
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            p.stderr.close()
+        err = kill_stream_and_wait_for_torque_off(chain, SO101, f"feetech:{chain.path}", REC)
     assert "speechact guard: the stream process died" in err and "(6 confirmed)" in err
 
 

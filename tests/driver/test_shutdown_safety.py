@@ -24,6 +24,7 @@ from speechact.driver.sources import MotionFileSource
 from speechact.driver.stream import exit_status, run_stream
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from tests.conftest import TAKE1
+from tests.fakes.killed_stream import kill_stream_and_wait_for_torque_off
 
 DXL = example_robot_path("dxl_upper_body")
 CAN = example_robot_path("can_mit_arms")
@@ -184,30 +185,7 @@ def test_a_killed_stream_still_gets_torque_off_from_the_bus_guard():
 
     robot = load_robot(DXL)
     with chain_for_robot(robot) as chain:
-        p = subprocess.Popen(
-            [sys.executable, "-m", "speechact.driver.cli", "stream", "--motion", REC, "--robot", str(DXL),
-             "--bus", f"dynamixel:{chain.path}", "--quiet"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
-        )  # fmt: skip
-        try:
-            deadline = time.monotonic() + 30
-            while not all(chain.torque().values()) and time.monotonic() < deadline:
-                time.sleep(0.05)  # torque goes on once the stream has opened the bus
-            assert all(chain.torque().values()) and p.poll() is None
-            time.sleep(0.5)
-            p.kill()
-            p.wait(timeout=10)
-            deadline = time.monotonic() + 5
-            while any(chain.torque().values()) and time.monotonic() < deadline:
-                time.sleep(0.02)
-            assert not any(chain.torque().values()), chain.torque()
-            err = p.stderr.read()
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-            p.stderr.close()
+        err = kill_stream_and_wait_for_torque_off(chain, DXL, f"dynamixel:{chain.path}", REC)
     assert "speechact guard: the stream process died" in err and "(14 confirmed)" in err
 
 
