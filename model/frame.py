@@ -23,6 +23,9 @@ class MotionFrame:
         the process (None for replayed recordings); latency = sink time - origin_s.
     speech_prob: the voice-activity detector's speaking probability for this frame's audio, in
         [0, 1] (``speechact.model.vad.VadStream``); None when no detector ran.
+    due_s: ``time.monotonic()`` at which sinks present this frame: the wall time of its audio
+        (frame n's start, ``t_s``) plus the session's fixed playback delay L, set by the stream
+        when it runs with a constant latency (issue #12); None = present on arrival.
     """
 
     t_s: float
@@ -33,6 +36,7 @@ class MotionFrame:
     index: int = 0
     origin_s: float | None = None
     speech_prob: float | None = None
+    due_s: float | None = None
 
     def __post_init__(self) -> None:
         if np.shape(self.poses) != (layout.POSE_DIM,):

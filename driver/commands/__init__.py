@@ -1,5 +1,5 @@
 """Subcommands of the ``speechact`` CLI, one module each (``register(subparsers)``)."""
 
-from speechact.driver.commands import bus, demo, eval, export, generate, mock_bus, stream, train
+from speechact.driver.commands import bus, demo, devices, eval, export, generate, mock_bus, say, stream, train
 
-COMMANDS = (demo, generate, stream, train, export, eval, mock_bus, bus)
+COMMANDS = (demo, generate, stream, say, train, export, eval, mock_bus, bus, devices)
