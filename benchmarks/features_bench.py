@@ -6,6 +6,7 @@ timed (p50/p99/max). ``max_abs_diff_vs_offline`` checks that streaming gave the 
 features.
 
     python benchmarks/features_bench.py [--seconds 60] [--repeats 3] [--block-ms 7 20 100]
+        [--framing causal|centered]
 """
 
 from __future__ import annotations
@@ -101,8 +102,14 @@ def main() -> None:
     ap.add_argument(
         "--block-ms", type=float, nargs="+", default=[7.0, 20.0, 100.0], help="stream block sizes"
     )
+    ap.add_argument(
+        "--framing",
+        choices=("causal", "centered"),
+        default="causal",
+        help="MFCC framing (default causal, as config/model/*.yaml; centered: models before it)",
+    )
     args = ap.parse_args()
-    cfg = MfccConfig()
+    cfg = MfccConfig(framing=args.framing)
     x = real_speech(args.seconds)
     common = {
         "bench": "mfcc",

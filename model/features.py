@@ -4,22 +4,37 @@ Framing
 -------
 Audio is 16 kHz mono float32. The hop is ``SAMPLES_PER_FRAME`` = 16000 / 30 = 533.33 samples:
 fractional, so that feature frame ``n`` belongs to motion frame ``n`` forever (an integer hop
-of 533 or 535 drifts by a frame every few seconds). Frame ``n`` is centred at the sample
+of 533 or 535 drifts by a frame every few seconds). Frame ``n`` is anchored at the sample
 
     c_n = round((n + 0.5) * 16000 / 30)        (``frame_center_sample(n)``, exact integers)
 
-that is, at the middle of motion frame ``n``'s interval [n/30, (n+1)/30) s. Its window covers
-the samples [c_n + o, c_n + o + win_length) with ``o = -(n_fft // 2) + (n_fft - win_length) // 2``
-(librosa's centred-frame convention; [c_n - 1024, c_n + 1024) with the defaults). Samples
-before 0 are zeros (the stream starts in silence). A stream that has received ``S`` samples
-has completed frame ``n`` once ``c_n + lookahead_samples(cfg) <= S``.
+that is, at the middle of motion frame ``n``'s interval [n/30, (n+1)/30) s. Where its window
+lies relative to ``c_n`` is ``MfccConfig.framing``:
+
+- ``"causal"`` (the model sizes in config/model/ use it): the window ENDS at the end of motion
+  frame ``n``, covering [c_n + 267 - win_length, c_n + 267). 267 samples past the anchor is
+  ``ceil((n + 1) * 16000 / 30)``, the first sample of frame ``n + 1``, for every ``n`` (at
+  16 kHz / 30 fps ``ceil((n + 1) R) - round((n + 0.5) R)`` is 267 whatever n). So frame ``n``
+  is complete the moment motion frame ``n`` has been heard: the lookahead is 267 samples past
+  the anchor (16.7 ms), none past the frame's end.
+- ``"centered"`` (the default, so that a saved config without the key reads as the framing
+  every model before it was trained with): the window is centred on ``c_n`` by librosa's
+  convention, [c_n + o, c_n + o + win_length) with ``o = -(n_fft // 2) + (n_fft - win_length)
+  // 2`` ([c_n - 1024, c_n + 1024) with the defaults): 1024 samples (64 ms) past the anchor,
+  757 past the frame's end.
+
+Samples before 0 are zeros (the stream starts in silence). A stream that has received ``S``
+samples has completed frame ``n`` once ``c_n + lookahead_samples(cfg) <= S``; the lookahead
+comes from the config (``lookahead_samples``), never a constant, and a latency budget adds it.
 
 Offline
 -------
 ``mfcc_frames(samples)`` returns N = floor(len(samples) * 30 / 16000) frames: one per whole
 motion frame covered by the audio. It is ``MfccStream.push(samples)`` followed by ``flush()``:
-the windows of the last frames (those with c_n + lookahead > len, about the last two) see
-zeros after the end of the audio, exactly as if the stream had been followed by silence. So
+with the centred framing the windows of the last frames (those with c_n + lookahead > len,
+about the last two) see zeros after the end of the audio, exactly as if the stream had been
+followed by silence; with the causal framing every frame's window lies inside the audio, so
+``flush()`` adds no frame that ``push`` had not already returned. So
 any chunking of the same samples gives the same frames (to float rounding, ~1e-12 inside,
 float32 out).
 
@@ -68,6 +83,7 @@ assert isinstance(MOTION_FPS, int) and 0 < MOTION_FPS < SAMPLE_RATE_HZ
 _MEL_SCALES = ("htk", "slaney")
 _MEL_NORMS = (None, "slaney")
 _DCT_NORMS = (None, "ortho")
+_FRAMINGS = ("centered", "causal")
 
 
 @dataclass(frozen=True)
@@ -82,6 +98,9 @@ class MfccConfig:
     dct_type: 2 (the only one supported); dct_norm: "ortho" | None (unscaled DCT-II, x2 as scipy).
     onset: append the onset strength (see the module docstring) as value ``n_mfcc`` of every
     frame, so frames have ``num_features = n_mfcc + 1`` values (False: ``n_mfcc``, as before).
+    framing: "causal" (frame n's window ends at the end of motion frame n: 267 samples of
+    lookahead) | "centered" (the window is centred on the frame: n_fft // 2 samples of lookahead;
+    the default, so that configs saved before the key existed load unchanged).
     """
 
     n_mfcc: int = 64
@@ -97,6 +116,7 @@ class MfccConfig:
     dct_type: int = 2
     dct_norm: str | None = "ortho"
     onset: bool = False
+    framing: str = "centered"
 
     def __post_init__(self) -> None:
         def bad(name: str, expected: str) -> InputError:
@@ -106,6 +126,8 @@ class MfccConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer):
                 raise bad(name, "an integer")
+        if self.framing not in _FRAMINGS:
+            raise bad("framing", f"one of {_FRAMINGS}")
         if self.n_fft < 16:
             raise bad("n_fft", ">= 16")
         if not 2 <= self.win_length <= self.n_fft:
@@ -166,7 +188,9 @@ class MfccConfig:
 
     @property
     def window_offset_samples(self) -> int:
-        """First window sample relative to the frame's centre (negative)."""
+        """First window sample relative to the frame's anchor ``c_n`` (negative)."""
+        if self.framing == "causal":
+            return _FRAME_END_AFTER_CENTER - self.win_length
         return -(self.n_fft // 2) + (self.n_fft - self.win_length) // 2
 
 
@@ -176,17 +200,23 @@ def frame_center_sample(n):
     return ((2 * n + 1) * SAMPLE_RATE_HZ + MOTION_FPS) // (2 * MOTION_FPS)
 
 
-# Samples from frame n's centre to the end of its motion frame, ceil((n+1) * 16000/30) - c_n,
-# at most (267): the window must reach that far, so that a frame never completes before its
-# motion frame has been heard (and push never runs ahead of num_frames).
-_FRAME_END_AFTER_CENTER = max(
+# Samples from frame n's centre to the end of its motion frame, ceil((n+1) * 16000/30) - c_n
+# (the first sample of frame n + 1): 267 for every n at 16 kHz / 30 fps (the framings repeat
+# every 30 frames). Every window must reach that far, so that a frame never completes before its
+# motion frame has been heard (and push never runs ahead of num_frames); the causal window ends
+# exactly there.
+_FRAME_ENDS_AFTER_CENTER = {
     -(-((n + 1) * SAMPLE_RATE_HZ) // MOTION_FPS) - frame_center_sample(n) for n in range(MOTION_FPS)
-)
+}
+assert len(_FRAME_ENDS_AFTER_CENTER) == 1, "the causal framing assumes one frame-end offset"
+_FRAME_END_AFTER_CENTER = _FRAME_ENDS_AFTER_CENTER.pop()
 
 
 def lookahead_samples(cfg: MfccConfig | None = None) -> int:
-    """Samples needed after a frame's centre: frame n is complete once c_n + this many samples
-    have arrived (1024 = 64 ms with the defaults). Add it to the latency budget."""
+    """Samples needed after a frame's anchor ``c_n``: frame n is complete once c_n + this many
+    samples have arrived. From the config: 267 (16.7 ms, the end of the motion frame) with
+    ``framing: causal``, n_fft // 2 = 1024 (64 ms) with the default centred framing. Add it to
+    the latency budget."""
     cfg = cfg or MfccConfig()
     return cfg.window_offset_samples + cfg.win_length
 

@@ -2,7 +2,8 @@
 points:
   num_surface: 64           # + 52 keypoints = 116 hybrid points per frame
   body_model: mannequin-x
-features: {}
+features:
+  framing: causal           # window ends at the end of its motion frame: 17 ms lookahead, not 64
 vqvae:
   num_codes: 256
   code_dim: 64
