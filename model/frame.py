@@ -8,6 +8,9 @@ import numpy as np
 
 from speechact.model.body import layout
 
+# VRM's vowel mouth presets, in the order of ``MotionFrame.visemes``.
+VISEME_NAMES: tuple[str, ...] = ("A", "I", "U", "E", "O")
+
 
 @dataclass(frozen=True)
 class MotionFrame:
@@ -26,6 +29,13 @@ class MotionFrame:
     due_s: ``time.monotonic()`` at which sinks present this frame: the wall time of its audio
         (frame n's start, ``t_s``) plus the session's fixed playback delay L, set by the stream
         when it runs with a constant latency (issue #12); None = present on arrival.
+    visemes: (5,) float32 weights in [0, 1] of VRM's mouth presets A, I, U, E, O
+        (``VISEME_NAMES``), from a causal formant analysis of the frame's audio
+        (``speechact.model.face_live``); zeros in silence; None when no face stage ran.
+    blink: (2,) float32 eyelid closure (left, right) in [0, 1], 1 = closed; None = no face stage.
+    mouth_open: mouth openness in [0, 1] normalised to the speaker's running level (speech uses
+        most of the range, silence closes it): what robot mouth servos follow; None = no face
+        stage. The face stage also writes the gaze into ``poses`` (the L_Eye, R_Eye joints).
     """
 
     t_s: float
@@ -37,6 +47,9 @@ class MotionFrame:
     origin_s: float | None = None
     speech_prob: float | None = None
     due_s: float | None = None
+    visemes: np.ndarray | None = None
+    blink: np.ndarray | None = None
+    mouth_open: float | None = None
 
     def __post_init__(self) -> None:
         if np.shape(self.poses) != (layout.POSE_DIM,):
@@ -53,6 +66,14 @@ class MotionFrame:
             )
         if self.speech_prob is not None and not 0.0 <= self.speech_prob <= 1.0:
             raise ValueError(f"MotionFrame.speech_prob must be in [0, 1] or None, got {self.speech_prob!r}")
+        if self.visemes is not None and np.shape(self.visemes) != (len(VISEME_NAMES),):
+            raise ValueError(
+                f"MotionFrame.visemes must be ({len(VISEME_NAMES)},), got {np.shape(self.visemes)}"
+            )
+        if self.blink is not None and np.shape(self.blink) != (2,):
+            raise ValueError(f"MotionFrame.blink must be (2,) (left, right), got {np.shape(self.blink)}")
+        if self.mouth_open is not None and not 0.0 <= self.mouth_open <= 1.0:
+            raise ValueError(f"MotionFrame.mouth_open must be in [0, 1] or None, got {self.mouth_open!r}")
 
     @property
     def jaw(self) -> np.ndarray:
