@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Install everything the test suite needs on a fresh Debian/Ubuntu machine, then run it.
 # Debian packages: chromium (viewer test), espeak-ng + sox (generated speech), libportaudio2
-# (sounddevice), and python3-venv where a virtual environment is needed (below). The torch pin
+# (sounddevice), pulseaudio + pulseaudio-utils + libasound2-plugins (the virtual microphone and
+# speaker the audio tests start: tests/fakes/pulse.py; PortAudio reaches them through ALSA's
+# pulse plugin), and python3-venv where a virtual environment is needed (below). The torch pin
 # in constraints/test.txt keeps the CPU build for tests only.
 #
 #   bash scripts/test.sh                 the whole suite, then the numerical comparisons again
@@ -35,7 +37,7 @@ if ! command -v "$PYTHON" >/dev/null; then
   echo "scripts/test.sh: PYTHON=$PYTHON: no such interpreter" >&2
   exit 2
 fi
-apt_install chromium espeak-ng sox libportaudio2
+apt_install chromium espeak-ng sox libportaudio2 pulseaudio pulseaudio-utils libasound2-plugins
 if is_externally_managed "$PYTHON"; then
   echo "$PYTHON is externally managed (PEP 668): testing in the virtual environment $VENV_DIR/" >&2
   make_venv "$PYTHON" "$VENV_DIR"
