@@ -15,6 +15,7 @@ failed or did not close cleanly.
 
 from __future__ import annotations
 
+import gc
 import signal
 import sys
 import time
@@ -134,6 +135,15 @@ def percentiles_ms(values_s: list[float]) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
+def _check_releaser(releaser) -> None:
+    """A released sink's failure, raised in the stream loop like a direct sink's."""
+    try:
+        releaser.check()
+    except SinkFailed as e:
+        e.sink = releaser.error_sink
+        raise
+
+
 def run_stream(
     source: FrameSource,
     sinks: list[Sink],
@@ -143,11 +153,20 @@ def run_stream(
     stats_json: str | Path | None = None,
     out=sys.stderr,
     log_every_s: float = LOG_EVERY_S,
+    sync=None,
+    freeze_gc: bool | None = None,
 ) -> dict:
     """Run ``source`` into ``sinks`` until the source ends or ``duration_s`` of stream time.
 
     Returns the stats dict (also written to ``stats_json`` if given). Sinks are opened in
     order and closed in reverse order, always.
+
+    sync: a ``speechact.driver.sync.SyncSession`` for a constant latency: every frame gets its
+    ``due_s`` before any sink sees it; the session's released sinks (which must be in ``sinks``:
+    the avatars) are written by its release thread at ``due_s``, the others (recorders, robots
+    with their own playout) at once. None: every sink gets every frame at once, ``due_s`` None.
+    freeze_gc: ``gc.freeze()`` once the sinks are open, so that a full collection late in a long
+    stream does not walk the start-up heap (default: with ``sync``, the live path).
     """
     opened: list[Sink] = []
     frames = 0
@@ -157,25 +176,44 @@ def run_stream(
     reason = "end of stream"
     failure = None
     console = _Console(out, status_every_s, log_every_s)
+    releaser = sync.releaser if sync is not None else None
+    released = sync.released_names if sync is not None else set()
+    sync_open = False
+    gc_frozen = False
     try:
         with sigterm_raises():
             for sink in sinks:
                 sink.open()
                 opened.append(sink)
+            direct = [s for s in opened if s.name not in released]
+            if sync is not None:
+                sync_open = True
+                for line in sync.open():
+                    console.message(line)
+            if freeze_gc if freeze_gc is not None else sync is not None:
+                gc.collect()
+                gc.freeze()
+                gc_frozen = True
             for batch in source.frames():
                 for frame in batch:
                     if duration_s is not None and frame.t_s >= duration_s:
                         reason = "duration reached"
                         raise StopIteration
                     w0 = time.perf_counter()
-                    for sink in opened:
+                    if sync is not None:
+                        frame = sync.stamp(frame)
+                    for sink in direct:
                         try:
                             sink.write(frame)
                         except SinkFailed as e:
                             e.sink = sink.name
                             raise
+                    if releaser is not None:
+                        releaser.put(frame)
                     write_s.append(time.perf_counter() - w0)
                     frames += 1
+                if releaser is not None:
+                    _check_releaser(releaser)
                 _messages(console, opened)
                 now = time.monotonic()
                 if console.every_s and now - last_status >= console.every_s:
@@ -185,6 +223,8 @@ def run_stream(
                         line = s.stats().get("status")
                         if line:
                             parts.append(line)
+                    if sync is not None:
+                        parts.append(sync.status())
                     console.status("  ".join(parts))
     except StopIteration:
         pass
@@ -197,6 +237,15 @@ def run_stream(
         failure = f"{getattr(e, 'sink', None) or 'sink'}: {e}"
     finally:
         errors = []
+        if sync_open:  # before the sinks close: the release thread writes to some of them
+            errors += sync.close(drain=sys.exc_info()[1] is None and reason in NORMAL_ENDS)
+            if releaser is not None and releaser.error is not None and failure is None:
+                e = releaser.error
+                failure = f"{releaser.error_sink or 'sink'}: {e}"
+                if reason in NORMAL_ENDS:
+                    reason = "sink failed"
+        if gc_frozen:
+            gc.unfreeze()
         # A stream that did not end normally (an exception on its way out, a signal, a failed
         # sink) tells the sinks that care (the recorder keeps a .partial file, not the target).
         if sys.exc_info()[1] is not None:
@@ -229,6 +278,9 @@ def run_stream(
         "sinks": {s.name: s.stats() for s in opened},
         "close_errors": errors,
     }
+    if sync is not None:
+        stats["sync"] = sync.stats()
+        stats.update(sync.top_level())
     # A source or sink may publish headline numbers (audio_s, rtf, latency_ms, ...) under
     # "summary" in its stats: they go to the top level, without overriding the loop's own keys.
     for part in (stats["source"], *stats["sinks"].values()):

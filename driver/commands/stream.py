@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from speechact.driver import sync
 from speechact.driver.commands.options import add_expressiveness_argument
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
@@ -15,6 +16,11 @@ The source is live audio run through the model (--audio mic | PATH | -), or a BE
 recording replayed without a model (--motion REC.npz: the way to dry-run a robot). Files are
 paced in real time unless --fast. Every way out (end, Ctrl-C, SIGTERM, an error) leaves robots
 at neutral with torque off.
+
+Paced audio runs at a constant latency L (stated at start and in the stats as
+playback_delay_ms): the robot and avatar sinks present each frame at its audio time + L, and
+--play plays the input audio L late on the output device (with --audio mic: a voice monitor in
+sync with the avatar).
 """
 
 
@@ -53,6 +59,7 @@ def register(sub) -> None:
     )
     o.add_argument("--stats-json", metavar="PATH", help="write latency/throughput stats as JSON")
     o.add_argument("--quiet", action="store_true", help="no live status line")
+    sync.add_arguments(p, play_default="default: off")
     robot.add_arguments(p)
     avatar.add_arguments(p)
     p.set_defaults(func=run)
@@ -82,6 +89,8 @@ def run(args) -> int:
             "it at many times human speed (the safety filter clamps most of it); drop --fast to drive "
             "a robot, or --robot to convert a file quickly"
         )
+    if args.motion and (args.play or args.play_device):
+        raise InputError("--play plays the input audio: it needs --audio, not --motion")
     source = build_source(args)
     sinks = []
     if args.record and str(args.record).lower().endswith(".bvh"):
@@ -92,13 +101,31 @@ def run(args) -> int:
         sinks.append(NpzRecorder(args.record))
     robot_sinks = robot.from_args(args)
     sinks += robot_sinks
-    sinks += avatar.from_args(args, robot_sinks=robot_sinks)
+    avatars = avatar.from_args(args, robot_sinks=robot_sinks)
+    sinks += avatars
+    session = None
+    if not args.motion:  # a replayed recording has no audio to keep in sync with
+        try:
+            session = sync.session_from_args(
+                args,
+                source.engine.meta,
+                block_ms=args.block_ms,
+                paced=not args.fast,
+                released=avatars,
+                play_auto=False,
+            )
+        except BaseException:
+            source.close()
+            raise
+        if session is not None:
+            source.audio = session.tap(source.audio)  # arrival times (and --play) from every block
     stats = run_stream(
         source,
         sinks,
         duration_s=args.duration,
         status_every_s=None if args.quiet else 0.5,
         stats_json=args.stats_json,
+        sync=session,
     )
     print(f"streamed {stats['frames']} frames ({stats['reason']})")
     if args.record:
