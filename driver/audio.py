@@ -12,7 +12,8 @@ its last sample reached the process; ``close()`` (idempotent) and ``stats()``.
   ``realtime=False``.
 - ``StdinAudioSource``: raw 16 kHz mono PCM on a byte stream (stdin by default), float32
   little-endian (``f32le``, the default) or signed 16-bit little-endian (``s16le``).
-- ``MicAudioSource``: the microphone via sounddevice (PortAudio), imported only when used.
+- ``MicAudioSource``: the microphone via sounddevice (PortAudio), imported only when used;
+  ``mic:NAME`` / ``mic:INDEX`` picks the input device (``resolve_device``).
 
 Bad input raises ``InputError`` with one line naming the source and the problem: a file that
 does not decode, an empty file or stream, a NaN/inf sample, a rate outside
@@ -430,13 +431,123 @@ class StdinAudioSource:
         }
 
 
+def import_sounddevice(label: str):
+    """sounddevice, or ``InputError`` when the PortAudio library is missing."""
+    try:
+        import sounddevice as sd
+    except OSError as e:  # sounddevice raises OSError when the PortAudio library is missing
+        raise InputError(
+            f"{label}: PortAudio is not available ({_one_line(e)}); install libportaudio2"
+        ) from e
+    return sd
+
+
+def parse_device(spec: int | str | None) -> int | str | None:
+    """``--audio mic:SPEC`` / ``--play-device SPEC``: None or "" (the default device), an index
+    ("3") or a name (substring)."""
+    if spec is None or isinstance(spec, int):
+        return spec
+    spec = spec.strip()
+    if not spec:
+        return None
+    return int(spec) if spec.isdigit() else spec
+
+
+def resolve_device(sd, spec: int | str | None, kind: str, label: str) -> tuple[int, dict]:
+    """(index, info) of the ``kind`` ("input"/"output") device ``spec`` names: None for the
+    default, an int index, or a name: a case-insensitive substring of one device's name (an
+    exact name wins over substrings). No match, an ambiguous name or a device without ``kind``
+    channels is an ``InputError`` of one line that lists the candidates."""
+    channels_key = f"max_{kind}_channels"
+    try:
+        devices = list(sd.query_devices())
+    except sd.PortAudioError as e:
+        raise InputError(f"{label}: PortAudio cannot list devices ({_one_line(e)})") from e
+    usable = [(i, d) for i, d in enumerate(devices) if d[channels_key] > 0]
+
+    def listing(cands) -> str:
+        return "; ".join(f"{i}: {d['name']}" for i, d in cands) or "none"
+
+    if not usable:
+        raise InputError(f"{label}: no {kind} device (PortAudio finds none; see `speechact devices`)")
+    if spec is None:
+        try:
+            info = sd.query_devices(None, kind)
+        except (ValueError, sd.PortAudioError) as e:
+            raise InputError(
+                f"{label}: no default {kind} device ({_one_line(e)}); pick one of: {listing(usable)}"
+            ) from e
+        index = info.get("index")
+        if index is None:
+            index = next(i for i, d in enumerate(devices) if d["name"] == info["name"])
+        return int(index), dict(info)
+    if isinstance(spec, int):
+        if 0 <= spec < len(devices) and devices[spec][channels_key] > 0:
+            return spec, dict(devices[spec])
+        raise InputError(f"{label}: no {kind} device with index {spec}; {kind} devices: {listing(usable)}")
+    want = spec.lower()
+    exact = [(i, d) for i, d in usable if d["name"].lower() == want]
+    found = exact or [(i, d) for i, d in usable if want in d["name"].lower()]
+    if len(found) == 1:
+        i, d = found[0]
+        return i, dict(d)
+    if not found:
+        raise InputError(f"{label}: no {kind} device matches {spec!r}; {kind} devices: {listing(usable)}")
+    raise InputError(
+        f"{label}: {spec!r} matches {len(found)} {kind} devices: {listing(found)}; "
+        "give the index or more of the name"
+    )
+
+
+def host_api_name(sd, info: dict) -> str:
+    try:
+        return str(sd.query_hostapis(info["hostapi"])["name"])
+    except Exception:
+        return "?"
+
+
+class _Recent:
+    """The last ``n`` values of a series (bounded for day-long streams) and their percentiles."""
+
+    def __init__(self, n: int = 4096) -> None:
+        from collections import deque
+
+        self.values: deque = deque(maxlen=n)
+
+    def add(self, v: float) -> None:
+        self.values.append(v)
+
+    def percentiles_ms(self) -> dict:
+        if not self.values:
+            return {"p50": None, "p99": None, "max": None}
+        a = np.asarray(self.values, np.float64) * 1e3
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+# PortAudio's time_info (stream clock) is trusted when the ADC/DAC time it gives lies within this
+# of the callback's own time; otherwise (a host API that gives zeros) the callback time is used.
+PA_TIME_SANE_S = 2.0
+DEFAULT_MIC_LATENCY = "low"
+FIRST_BLOCK_TIMEOUT_S = 5.0
+
+
 class MicAudioSource:
     """The microphone through sounddevice (PortAudio), 16 kHz mono float32 blocks.
 
-    Opens the device at 16 kHz when it supports that rate, else at its default rate with soxr
-    resampling. PortAudio's callback puts each block with its arrival time on a bounded queue
-    (about 2 s; a full queue drops the block and counts it); ``blocks()`` waits on the queue for
-    at most ``queue_timeout_s`` and raises ``InputError`` when the device delivers nothing.
+    ``device``: None (the default input), an index or a name (case-insensitive substring;
+    see ``resolve_device``). Opens the device at 16 kHz when it supports that rate, else at its
+    default rate with soxr resampling, with PortAudio's ``latency`` (``"low"`` by default: a
+    high-latency input buffers ~85 ms before the callback where a low one buffers ~13 ms).
+
+    PortAudio's callback puts each piece on a bounded queue (about 2 s; a full queue drops the
+    piece and counts it) with its arrival time: the time its last sample was at the ADC
+    (``time_info.inputBufferAdcTime`` + the piece's length, moved from PortAudio's stream clock
+    onto ``time.monotonic()`` through the callback's ``currentTime``), so that the latency the
+    engine reports includes the device's buffering. ``input_latency_ms`` in the stats is that
+    buffering (callback time - ADC time of the piece's last sample). ``blocks()`` waits
+    ``first_block_timeout_s`` for the first piece (a device through ALSA's PulseAudio plugin
+    may take 1-2 s to start) and ``queue_timeout_s`` between pieces, and raises ``InputError``
+    when the device delivers nothing for that long.
     """
 
     def __init__(
@@ -445,29 +556,26 @@ class MicAudioSource:
         device: int | str | None = None,
         *,
         queue_timeout_s: float = 2.0,
+        first_block_timeout_s: float = FIRST_BLOCK_TIMEOUT_S,
+        latency: str | float = DEFAULT_MIC_LATENCY,
     ) -> None:
         self.block = block_samples(block_ms)
         self.block_ms = float(block_ms)
-        self.device = device
+        self.device = parse_device(device)
         self.queue_timeout_s = queue_timeout_s
-        label = "mic" if device is None else f"mic {device!r}"
+        self.first_block_timeout_s = max(first_block_timeout_s, queue_timeout_s)
+        self.latency = latency
+        label = "mic" if self.device is None else f"mic {self.device!r}"
         self.name = label
-        try:
-            import sounddevice as sd
-        except OSError as e:  # sounddevice raises OSError when the PortAudio library is missing
-            raise InputError(
-                f"{label}: PortAudio is not available ({_one_line(e)}); install libportaudio2"
-            ) from e
+        sd = import_sounddevice(label)
         self._sd = sd
-        try:
-            info = sd.query_devices(device, "input")
-        except (ValueError, sd.PortAudioError) as e:
-            raise InputError(
-                f"{label}: no input device ({_one_line(e)}); list devices with `python -m sounddevice`"
-            ) from e
+        self.device_index, info = resolve_device(sd, self.device, "input", label)
         self.device_name = str(info.get("name", device))
+        self.host_api = host_api_name(sd, info)
         try:
-            sd.check_input_settings(device=device, channels=1, dtype="float32", samplerate=SAMPLE_RATE_HZ)
+            sd.check_input_settings(
+                device=self.device_index, channels=1, dtype="float32", samplerate=SAMPLE_RATE_HZ
+            )
             self.rate_hz = SAMPLE_RATE_HZ
         except (ValueError, sd.PortAudioError):
             self.rate_hz = int(round(float(info["default_samplerate"])))
@@ -477,14 +585,29 @@ class MicAudioSource:
         self._queue: queue.Queue = queue.Queue(maxsize=max(4, int(np.ceil(2000.0 / self.block_ms))))
         self.dropped_blocks = 0
         self.status_flags = 0
+        self.adc_time_used = 0  # callbacks whose arrival came from PortAudio's ADC time
+        self._input_latency = _Recent()
         self._stream = None
+        self._stream_latency_s: float | None = None
+        self._started_s: float | None = None
+        self.first_block_s: float | None = None  # start -> first piece, seconds
 
     def _callback(self, indata, frames, time_info, status) -> None:
-        arrival = time.monotonic()
+        now = time.monotonic()
         if status:
             self.status_flags += 1
+        arrival = now
         try:
-            self._queue.put_nowait((indata[:, 0].copy(), arrival))
+            lag = float(time_info.currentTime) - float(time_info.inputBufferAdcTime)
+        except (AttributeError, TypeError, ValueError):
+            lag = None
+        if lag is not None and float(time_info.inputBufferAdcTime) > 0 and 0.0 <= lag < PA_TIME_SANE_S:
+            # ADC time of the piece's first sample, on the monotonic clock, + its length.
+            arrival = min(now, now - lag + frames / self.rate_hz)
+            self.adc_time_used += 1
+        self._input_latency.add(now - arrival)
+        try:
+            self._queue.put_nowait((indata[:, 0].copy(), arrival, now))
         except queue.Full:
             self.dropped_blocks += 1
 
@@ -495,25 +618,33 @@ class MicAudioSource:
             self._stream = sd.InputStream(
                 samplerate=self.rate_hz,
                 blocksize=max(1, round(self.block_ms * self.rate_hz / 1000)),
-                device=self.device,
+                device=self.device_index,
                 channels=1,
                 dtype="float32",
+                latency=self.latency,
                 callback=self._callback,
             )
+            self._stream_latency_s = float(self._stream.latency)
+            self._started_s = time.monotonic()
             self._stream.start()
-        except sd.PortAudioError as e:
+        except (sd.PortAudioError, ValueError) as e:
             raise InputError(f"{self.name}: cannot open the input stream ({_one_line(e)})") from e
         while self._stream is not None:
+            wait = self.queue_timeout_s if self.first_block_s is not None else self.first_block_timeout_s
             try:
-                piece, arrival = self._queue.get(timeout=self.queue_timeout_s)
+                piece, arrival, _ = self._queue.get(timeout=wait)
             except queue.Empty:
-                raise InputError(
-                    f"{self.name}: no audio from {self.device_name!r} for {self.queue_timeout_s:g} s"
-                ) from None
+                what = "no audio" if self.first_block_s is not None else "no audio at start"
+                raise InputError(f"{self.name}: {what} from {self.device_name!r} for {wait:g} s") from None
+            if self.first_block_s is None:
+                self.first_block_s = time.monotonic() - self._started_s
             self._check.check(piece[:, None])
-            for block in self._reblock.feed(piece):
+            out = self._reblock.feed(piece)
+            # Block j of k ends (k - 1 - j) blocks + the carried remainder before the piece's end.
+            rest = self._reblock._carry.shape[0]
+            for j, block in enumerate(out):
                 self._count.add(block)
-                yield block, arrival
+                yield block, arrival - (rest + (len(out) - 1 - j) * self.block) / SAMPLE_RATE_HZ
 
     def close(self) -> None:
         """Stop and close the input stream (idempotent)."""
@@ -525,23 +656,35 @@ class MicAudioSource:
                 stream.close()
 
     def stats(self) -> dict:
+        lat = self._input_latency.percentiles_ms()
         return {
             "kind": "mic",
             "device": self.device_name,
+            "device_index": self.device_index,
+            "host_api": self.host_api,
             "input_rate_hz": self.rate_hz,
             "resampled": self.rate_hz != SAMPLE_RATE_HZ,
+            "latency_setting": self.latency,
+            "stream_latency_ms": None if self._stream_latency_s is None else self._stream_latency_s * 1e3,
+            "input_latency_ms": lat,
+            "adc_timestamps": self.adc_time_used > 0,
+            "first_block_ms": None if self.first_block_s is None else self.first_block_s * 1e3,
             "dropped_blocks": self.dropped_blocks,
             "status_flags": self.status_flags,
             "clip_runs": self._check.clip_runs,
             "clipped_samples": self._check.clipped_samples,
             **self._count.as_dict(),
+            "status": f"audio {self._count.samples / SAMPLE_RATE_HZ:.1f}s"
+            + ("" if lat["p50"] is None else f" input latency {lat['p50']:.0f}ms"),
         }
 
 
 def open_audio_source(
     spec: str, block_ms: float = 20.0, *, realtime: bool = True, stdin_format: str | None = None
 ) -> AudioSource:
-    """The source for ``--audio``: "mic" (the default input device), "-" (stdin) or a file path.
+    """The source for ``--audio``: "mic" (the default input device), "mic:NAME" or "mic:INDEX"
+    (an input device: a case-insensitive part of its name, or its index in `speechact devices`),
+    "-" (stdin) or a file path.
 
     stdin_format: ``--stdin-format`` (``f32le`` when None); given with anything but "-" it is an
     error, since it would silently do nothing."""
@@ -549,8 +692,8 @@ def open_audio_source(
         return StdinAudioSource(block_ms, fmt=stdin_format or DEFAULT_STDIN_FORMAT)
     if stdin_format is not None:
         raise InputError(f"--stdin-format applies only to --audio - (stdin), not to --audio {spec}")
-    if spec == "mic":
-        return MicAudioSource(block_ms)
+    if spec == "mic" or spec.startswith("mic:"):
+        return MicAudioSource(block_ms, device=parse_device(spec[4:]) if spec.startswith("mic:") else None)
     return FileAudioSource(spec, block_ms, realtime=realtime)
 
 
