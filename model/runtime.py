@@ -23,6 +23,7 @@ Pieces, from the bottom up:
   Last, the idle stage (``speechact.model.idle``): in non-speech the body settles into an idle
   played from real quiet motion; in speech the gestures are the model's, sized by the voice's
   loudness and by ``expressiveness``. Constant work per window, whatever the stream's length.
+  Then the face stage (``speechact.model.face_live``): visemes, blinks, gaze, mouth openness.
 - ``generate_offline(model, samples)``: a whole clip. Features over the whole clip at once, the
   translator window by window (it is autoregressive: each window's input holds the code just
   decoded), then the decoder, G_P and the face over all windows in a few long calls (their
@@ -61,6 +62,7 @@ import numpy as np
 from speechact.model.body import layout
 from speechact.model.body.models import KEYPOINT_JOINTS
 from speechact.model.errors import InputError
+from speechact.model.face_live import FaceLive, face_arrays
 from speechact.model.features import (
     SAMPLE_RATE_HZ,
     MfccConfig,
@@ -842,6 +844,7 @@ class MotionEngine:
             self._vad.reset()
         if self._shaper is not None:
             self._shaper.reset(self.seed)
+        self._face_live = FaceLive(self.seed)
 
     @property
     def frames_emitted(self) -> int:
@@ -862,6 +865,7 @@ class MotionEngine:
             self.stage_s["vad"].add(time.perf_counter() - t1)
         if self._shaper is not None:
             self._levels.extend(self._level_stream.feed(x))  # complete at each frame's end
+        self._face_live.feed(x)
         return self._consume(feats, origin, limit=None)
 
     def flush(self, arrival_s: float | None = None) -> list[MotionFrame]:
@@ -962,7 +966,7 @@ class MotionEngine:
                 )
             )
             self._frames_out += 1
-        return frames
+        return self._face_live.apply(frames)
 
     def stats(self) -> dict:
         """Windows and frames so far, and per-stage compute times (ms percentiles, totals in s)."""
@@ -1069,7 +1073,8 @@ def generate_offline(
     """Motion for a whole clip: dict(poses (T, 165), trans (T, 3), expressions (T, 100)) float32,
     T = floor(len * 30 / 16000), plus ``codes`` (windows,) int64 and, with the VAD on,
     ``speech_prob`` (T,) float32 and ``gesture_weight`` (T,) float32 (the idle stage's blend
-    weight w: 0 = idle pose, 1 = the model's pose; None-free only when idle is on).
+    weight w: 0 = idle pose, 1 = the model's pose; None-free only when idle is on), and the face
+    stage's ``visemes`` (T, 5), ``blink`` (T, 2), ``mouth_open`` (T,) (gaze in the eye joints).
 
     model: a runner, an exported model directory, a training run folder, or None (the bundled
     model). vad, idle, expressiveness: as ``MotionEngine``'s. Equal (to float rounding) to
@@ -1155,6 +1160,7 @@ def generate_offline(
         out["speech_prob"] = probs
     if weights:
         out["gesture_weight"] = np.concatenate(weights)[:total]
+    out.update(face_arrays(x, out["poses"], probs, int(seed)))  # gaze into poses; visemes, blink, mouth
     return out
 
 
