@@ -12,10 +12,18 @@ are at rest; a chain of local rotations composes parent first: ``R = R_parent @ 
    With YXZ on [Neck, Head]: Y > 0 turns the face to the body's left, X > 0 nods down, Z > 0
    brings the right ear toward the right shoulder. Jaw X > 0 opens the mouth.
 
-2. Direction mapping (``DirectionSource``) for arms, from joint positions (m, world frame),
-   expressed in the torso frame = the global orientation of Spine3 (pelvis, spine 1-3 local
-   rotations composed). The right arm is mirrored (x -> -x) into the left arm's frame, so one
-   set of definitions serves both sides and mirror-symmetric poses give equal angles.
+2. Direction mapping (``DirectionSource``) for arms, from the upper-arm and forearm directions
+   in the torso frame = the global orientation of Spine3 (pelvis, spine 1-3 local rotations
+   composed). The right arm is mirrored (x -> -x) into the left arm's frame, so one set of
+   definitions serves both sides.
+
+   Relative to the rest pose: a segment's direction is its rest direction turned by the pose's
+   rotations (collar and shoulder for the upper arm, then the elbow for the forearm), with the
+   rest directions of both arms made mirror images of each other (the mean of the left arm's
+   and the mirrored right arm's, from the body model's rest skeleton). The bundled body's rest
+   skeleton is not left/right symmetric (its left elbow sits 31 mm lower): read from joint
+   positions, the zero pose gave l_elbow 22.7 deg against r_elbow 6.9 deg. With symmetric rest
+   directions, mirrored human poses give exactly mirrored robot angles.
    The robot arm assumed (rest: hanging straight down, -y):
 
        R_arm = Rx(-pitch) @ Rz(roll) @ Ry(yaw) @ Rx(-elbow)
@@ -53,10 +61,16 @@ ARM_JOINTS = {
     "left": ("L_Shoulder", "L_Elbow", "L_Wrist"),
     "right": ("R_Shoulder", "R_Elbow", "R_Wrist"),
 }
+# The local rotations that turn each arm's segments, from the torso (Spine3) down.
+ARM_CHAINS = {
+    "left": (("L_Collar", "L_Shoulder"), "L_Elbow"),
+    "right": (("R_Collar", "R_Shoulder"), "R_Elbow"),
+}
 # Below these, pitch (cos roll) and yaw (sin elbow) fade to "hold the previous value".
 PITCH_SINGULAR_BAND = np.sin(np.deg2rad(12.0))
 YAW_SINGULAR_BAND = np.sin(np.deg2rad(12.0))
 MIRROR_X = np.diag([-1.0, 1.0, 1.0])
+_ZERO3, _EYE3 = np.zeros(3), np.eye(3)
 
 
 def _smoothstep(x: float) -> float:
@@ -155,15 +169,35 @@ def euler_intrinsic(r: np.ndarray, order: str) -> np.ndarray:
         return Rotation.from_matrix(r).as_euler(order.upper())
 
 
+def symmetric_rest_directions(rest) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per arm, (upper-arm, forearm) rest directions (unit, SMPL-X rest frame) made mirror images.
+
+    ``rest``: a ``speechact.model.body.skeleton.Skeleton``. Each is the mean of the left arm's
+    rest direction and the mirrored right arm's; the right arm gets the mirror image.
+    """
+    off = np.asarray(rest.offsets_m, dtype=np.float64)
+
+    def unit(v: np.ndarray) -> np.ndarray:
+        return v / np.linalg.norm(v)
+
+    seg = {
+        arm: tuple(unit(off[layout.JOINT_INDEX[n]]) for n in names[1:]) for arm, names in ARM_JOINTS.items()
+    }
+    upper = unit(seg["left"][0] + MIRROR_X @ seg["right"][0])
+    fore = unit(seg["left"][1] + MIRROR_X @ seg["right"][1])
+    return {"left": (upper, fore), "right": (MIRROR_X @ upper, MIRROR_X @ fore)}
+
+
 class Retargeter:
     """One robot's mapping from an SMPL-X frame to its joint angles (servo rad, YAML order).
 
-    Call with ``poses`` (165,) and, when the robot has direction sources, ``joints`` (55, 3)
-    joint positions (``speechact.model.body.models.load_body_model().joints``). The output is
+    Call with ``poses`` (165,). Arm directions come from the pose's rotations and the rest
+    skeleton ``rest`` (a ``speechact.model.body.skeleton.Skeleton``; default: the bundled body's,
+    ``default_skeleton()``), made left/right symmetric (see the module docstring). The output is
     *before* the safety filter: it may exceed limits and may hold NaN.
     """
 
-    def __init__(self, robot: Robot) -> None:
+    def __init__(self, robot: Robot, rest=None) -> None:
         self.robot = robot
         self.joint_names = robot.joint_names
         self._rotation_keys: dict[tuple[tuple[str, ...], str], list[tuple[int, int]]] = {}
@@ -179,8 +213,17 @@ class Retargeter:
                 self._direction.setdefault(src.arm, []).append((i, src.quantity))
             else:
                 self._fixed.append(i)
+        self._rest_dirs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         if self._direction:
             needed.update(TORSO_CHAIN)
+            for arm in self._direction:
+                upper, elbow = ARM_CHAINS[arm]
+                needed.update((*upper, elbow))
+            if rest is None:
+                from speechact.model.body.skeleton import default_skeleton
+
+                rest = default_skeleton()
+            self._rest_dirs = symmetric_rest_directions(rest)
         self._needed = np.array(sorted(layout.JOINT_INDEX[n] for n in needed), dtype=int)
         self._arm_state = {arm: ArmState() for arm in ARM_JOINTS}
         self._sign = np.array([j.sign for j in robot.joints])
@@ -190,14 +233,26 @@ class Retargeter:
 
     @property
     def needs_joint_positions(self) -> bool:
-        return bool(self._direction)
+        """False: arm directions come from the pose's rotations and the rest skeleton."""
+        return False
+
+    def arm_segments(self, local: np.ndarray, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        """(upper-arm, forearm) unit directions in the torso frame from local rotations (55, 3, 3)."""
+        upper, elbow = ARM_CHAINS[arm]
+        d_upper, d_fore = self._rest_dirs[arm]
+        r_upper = chain_rotation(local, upper)
+        r_fore = r_upper @ local[layout.JOINT_INDEX[elbow]]
+        return r_upper @ d_upper, r_fore @ d_fore
 
     def reset(self) -> None:
         """Forget the previous frame (start of a new stream)."""
         self._arm_state = {arm: ArmState() for arm in ARM_JOINTS}
 
     def source_angles(self, poses: np.ndarray, joints: np.ndarray | None = None) -> np.ndarray:
-        """The SMPL-X source angle of every robot joint (rad), before sign/scale/offset."""
+        """The SMPL-X source angle of every robot joint (rad), before sign/scale/offset.
+
+        ``joints`` (joint positions) is accepted for callers that still pass it and not used:
+        arm directions come from the rotations (rest-relative)."""
         poses = np.asarray(poses, dtype=np.float64).reshape(layout.NUM_JOINTS, 3)
         out = np.full(len(self.joint_names), np.nan)
         local = np.zeros((layout.NUM_JOINTS, 3, 3))
@@ -216,14 +271,13 @@ class Retargeter:
             for i, comp in targets:
                 out[i] = e[comp]
         if self._direction:
-            if joints is None:
-                raise ValueError("this robot maps arm directions: pass joint positions (55, 3)")
-            joints = np.asarray(joints, dtype=np.float64)
             torso = chain_rotation(local, TORSO_CHAIN)
             for arm, targets in self._direction.items():
-                s, e, w = (joints[layout.JOINT_INDEX[n]] for n in ARM_JOINTS[arm])
-                if np.isfinite(torso).all():
-                    angles = arm_angles(s, e, w, torso, mirror=arm == "right", state=self._arm_state[arm])
+                u, f = self.arm_segments(local, arm)
+                if np.isfinite(torso).all() and np.isfinite(u).all() and np.isfinite(f).all():
+                    # u, f are already in the torso frame: positions 0, u, u + f in it
+                    state = self._arm_state[arm]
+                    angles = arm_angles(_ZERO3, u, u + f, _EYE3, mirror=arm == "right", state=state)
                 else:
                     angles = {q: np.nan for _, q in targets}
                 for i, q in targets:

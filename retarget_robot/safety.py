@@ -33,6 +33,10 @@ from speechact.retarget_robot.description import JointConfig, SafetyConfig
 CHANGED_TOL_RAD = 1e-3  # a command "changed by the filter" differs from its target by more than this
 WAITING, RAMP, TRACK, WATCHDOG, SHUTDOWN, DONE = "waiting", "ramp", "track", "watchdog", "shutdown", "done"
 PHASES = (WAITING, RAMP, TRACK, WATCHDOG, SHUTDOWN, DONE)
+# Why the filter changed a command (``SafetyFilter.cause``), and the phases clamps are reported by.
+CAUSE_POSITION, CAUSE_VELOCITY, CAUSE_ACCELERATION = 1, 2, 3
+CAUSES = {CAUSE_POSITION: "position", CAUSE_VELOCITY: "velocity", CAUSE_ACCELERATION: "acceleration"}
+CLAMP_PHASES = ("ramp", "tracking", "ease")
 
 
 @dataclass(frozen=True)
@@ -66,11 +70,40 @@ class JointLimits:
         return (q >= self.min_rad - eps) & (q <= self.max_rad + eps)
 
 
+def _v_stop(dist: np.ndarray, accel: np.ndarray, dt: float) -> np.ndarray:
+    """The fastest speed from which a joint still stops within ``dist`` under ``accel``, for a
+    discrete step of ``dt``: v such that v*dt/2 + v^2/(2a) = dist. Braking at ``accel`` from
+    exactly this speed lands exactly on the next tick's curve (the curve is closed under one
+    step), so a command kept under it can always stop in time."""
+    half = accel * dt / 2.0
+    return -half + np.sqrt(half * half + 2.0 * accel * np.maximum(dist, 0.0))
+
+
 class SafetyFilter:
     """Position, velocity and acceleration limits on every command; NaN/inf -> hold.
 
     dt_s: the control period. ``reset(q)`` sets the starting command (clipped into the limits);
-    ``step(target, speed_scale)`` returns the next command.
+    ``step(target, speed_scale, target_velocity, target_acceleration)`` returns the next command.
+
+    Trajectory following: with ``target_velocity`` (the target's own velocity at this tick, a
+    backward difference over one period), the filter plans *relative to the moving target*: it
+    feeds the target's velocity forward and brakes only the gap between command and target (so a
+    feasible target is followed exactly, with no lag, and an infeasible one is caught up with as
+    fast as the limits allow, without overshoot). Without it the target is taken as standing
+    still (the behaviour before trajectory following: a moving joint trails by about v/(2a)).
+
+    Guarantees, whatever the inputs: every command is inside [min_rad, max_rad]; it differs from
+    the previous one by at most ``max_velocity_rad_s * dt``; its velocity differs from the
+    previous velocity by at most ``max_acceleration_rad_s2 * dt`` (``speed_scale`` < 1 scales
+    the plan, but slowing down to the scaled speed uses the full acceleration, never a jump);
+    and the joint is never so fast that it could not stop at a position limit.
+
+    After each step: ``changed`` (the command differs from the requested target by more than
+    ``CHANGED_TOL_RAD``), ``held`` (target not finite), ``cause`` (per joint: 0 = not changed,
+    else why: ``CAUSE_POSITION`` target outside the limits or braking for a limit,
+    ``CAUSE_VELOCITY``, ``CAUSE_ACCELERATION`` the acceleration limit or the braking curve) and
+    ``hard_cause`` (the same codes where the *unscaled* limits bound the step: what overrides a
+    slowed plan such as the ease to neutral).
     """
 
     def __init__(self, limits: JointLimits, dt_s: float) -> None:
@@ -84,6 +117,8 @@ class SafetyFilter:
         self.last_safe = self.q.copy()
         self.changed = np.zeros(n, dtype=bool)  # last step: command differs from the target
         self.held = np.zeros(n, dtype=bool)  # last step: target was not finite
+        self.cause = np.zeros(n, dtype=np.int8)
+        self.hard_cause = np.zeros(n, dtype=np.int8)
 
     def reset(self, q_rad: np.ndarray, joints: np.ndarray | None = None) -> None:
         """Start from ``q_rad`` (e.g. present positions), at rest. ``joints``: only these indices."""
@@ -96,8 +131,18 @@ class SafetyFilter:
         self.v[idx] = 0.0
         self.last_safe[idx] = q
 
-    def step(self, target_rad: np.ndarray, speed_scale: float = 1.0) -> np.ndarray:
-        """The next command (a new array) toward ``target_rad``; velocity/acceleration scaled."""
+    def step(
+        self,
+        target_rad: np.ndarray,
+        speed_scale: float = 1.0,
+        target_velocity: np.ndarray | None = None,
+        target_acceleration: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The next command (a new array) toward ``target_rad``; velocity/acceleration scaled.
+
+        target_velocity, target_acceleration (rad/s, rad/s^2, optional): the target's own motion
+        at this tick; non-finite entries count as 0.
+        """
         lim, dt = self.limits, self.dt_s
         t = np.array(target_rad, dtype=np.float64)
         bad = ~np.isfinite(t)
@@ -105,35 +150,82 @@ class SafetyFilter:
         self.last_safe[~bad] = t[~bad]
         requested = t.copy()
         t = np.clip(t, lim.min_rad, lim.max_rad)
-        vmax = lim.max_velocity_rad_s * speed_scale
-        amax = lim.max_acceleration_rad_s2 * speed_scale
-        dq = t - self.q
-        dist = np.abs(dq)
-        # The fastest speed from which the joint still stops at the target under amax, for a
-        # discrete step of dt: v such that v*dt/2 + v^2/(2a) = dist.
-        half = amax * dt / 2.0
-        v_stop = -half + np.sqrt(half * half + 2.0 * amax * dist)
-        speed = np.minimum(np.minimum(dist / dt, v_stop), vmax)
-        v_des = np.sign(dq) * speed
-        v_new = np.clip(v_des, self.v - amax * dt, self.v + amax * dt)
-        v_new = np.clip(v_new, -vmax, vmax)
-        q_new = np.clip(self.q + v_new * dt, lim.min_rad, lim.max_rad)
+        outside = t != requested
+        v_hard, a_hard = lim.max_velocity_rad_s, lim.max_acceleration_rad_s2
+        vmax = v_hard * speed_scale
+        amax = a_hard * speed_scale
+        if target_velocity is None:
+            vt = np.zeros_like(t)
+        else:
+            vt = np.array(target_velocity, dtype=np.float64)
+            vt = np.clip(np.where(np.isfinite(vt) & ~bad, vt, 0.0), -vmax, vmax)
+            # a target held at a limit does not move on past it
+            vt[((t >= lim.max_rad) & (vt > 0)) | ((t <= lim.min_rad) & (vt < 0))] = 0.0
+        a_rel = amax
+        if target_acceleration is not None:
+            at = np.array(target_acceleration, dtype=np.float64)
+            at = np.where(np.isfinite(at) & ~bad, np.abs(at), 0.0)
+            # what is left to close the gap while also following the target's own acceleration
+            a_rel = np.clip(amax - at, 0.25 * amax, amax)
+        # The gap to close beyond moving with the target this step, braked so that the command
+        # meets the target at the target's velocity (relative braking curve).
+        gap = t - self.q - vt * dt
+        dist = np.abs(gap)
+        v_des = vt + np.sign(gap) * np.minimum(dist / dt, _v_stop(dist, a_rel, dt))
+        v1 = np.clip(v_des, self.v - amax * dt, self.v + amax * dt)
+        v2 = np.clip(v1, -vmax, vmax)
+        # slowing down to a scaled speed never brakes harder than the real limit
+        v3 = np.clip(v2, self.v - a_hard * dt, self.v + a_hard * dt)
+        # never so fast that the joint could not stop at a position limit
+        down, up = _v_stop(self.q - lim.min_rad, a_hard, dt), _v_stop(lim.max_rad - self.q, a_hard, dt)
+        v4 = np.clip(v3, -down, up)
+        q_new = np.clip(self.q + v4 * dt, lim.min_rad, lim.max_rad)
         self.v = (q_new - self.q) / dt
         self.q = q_new
         self.changed = np.abs(q_new - requested) > CHANGED_TOL_RAD
         self.held = bad
+        pos = outside | (v4 != v3)
+        vel = v2 != v1
+        why = np.where(pos, CAUSE_POSITION, np.where(vel, CAUSE_VELOCITY, CAUSE_ACCELERATION))
+        self.cause = np.where(self.changed, why, 0).astype(np.int8)
+        self.hard_cause = np.where(
+            v4 != v3, CAUSE_POSITION, np.where(v3 != v2, CAUSE_ACCELERATION, 0)
+        ).astype(np.int8)
         return q_new.copy()
 
 
-class Timeline:
-    """Jitter buffer + linear interpolation of frame targets onto the control clock.
+def _hermite(t0, p0, m0, t1, p1, m1, tau):
+    """Cubic Hermite between (t0, p0) and (t1, p1) with end tangents m0, m1 (per second)."""
+    h = t1 - t0
+    s = (tau - t0) / h
+    s2, s3 = s * s, s * s * s
+    return (
+        (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * h * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * h * m1
+    )
 
-    push(t_s, q, arrival_s): a frame's stream time, its target vector, and when it arrived
-    (host monotonic seconds). sample(now_s) -> (stream time played, target). The playout
-    offset follows the largest recent ``arrival_s - t_s`` plus one frame period (interpolating
-    toward the next frame needs it to be there: one frame, 33 ms, of added latency): it rises at
-    once when frames come later than expected, and falls slowly (``relax``, seconds per second)
-    when they come early, so play-out never jumps forward.
+
+class Timeline:
+    """Jitter buffer + interpolation of frame targets onto the control clock.
+
+    push(t_s, q, arrival_s, due_s): a frame's stream time, its target vector, when it arrived
+    (host monotonic seconds) and, optionally, when it is due (``MotionFrame.due_s``).
+
+    Play-out: the target at host time ``now`` is the pose of stream time ``tau = now - offset``.
+
+    - With due times (a constant-latency stream), ``offset = due_s - t_s`` exactly: the command
+      at wall time t is the pose of audio time t - L, whatever the arrival jitter. A frame that
+      comes after its due time is counted (``late_frames``); while the next frame is missing the
+      last one is held (never extrapolated) and each such tick is counted (``starved_ticks``).
+    - Without (``due_s`` None): the offset follows the largest recent ``arrival_s - t_s`` plus one
+      frame period (interpolating toward the next frame needs it to be there: one frame, 33 ms,
+      of added latency): it rises at once when frames come later than expected, and falls slowly
+      (``relax``, seconds per second) when they come early, so play-out never jumps forward.
+
+    Between frames the target is a cubic Hermite curve through the frames (tangents from the
+    neighbouring frames, one-sided at the ends of what has arrived), so its
+    velocity is continuous: a joint can follow it exactly where the limits allow.
+    ``sample(now)`` gives (tau, target); ``sample_motion(now, dt)`` also gives the target's
+    velocity and acceleration over the last control periods (backward differences on the curve).
     """
 
     def __init__(self, n: int, *, window: int = 45, relax: float = 0.02, period_s: float = 1 / 30) -> None:
@@ -144,48 +236,111 @@ class Timeline:
         self.frames: deque[tuple[float, np.ndarray]] = deque()
         self._late: deque[float] = deque(maxlen=window)
         self.offset_s: float | None = None
+        self.due_offset_s: float | None = None
         self._last_sample_s: float | None = None
         self.last_arrival_s: float | None = None
+        self.late_frames = 0
+        self.starved_ticks = 0
 
     def clear(self) -> None:
         self.frames.clear()
         self._late.clear()
         self.offset_s = None
+        self.due_offset_s = None
         self._last_sample_s = None
 
-    def push(self, t_s: float, q: np.ndarray, arrival_s: float) -> None:
+    def push(self, t_s: float, q: np.ndarray, arrival_s: float, due_s: float | None = None) -> None:
         if self.frames and t_s <= self.frames[-1][0]:
             self.clear()  # the stream clock went back (a new stream): start over
         if self.frames:
             self.period_s = min(max(t_s - self.frames[-1][0], 1e-3), 1.0)
         self.frames.append((float(t_s), np.asarray(q, dtype=np.float64)))
+        self.last_arrival_s = arrival_s
+        if due_s is not None and np.isfinite(due_s):
+            self.due_offset_s = float(due_s) - float(t_s)
+            self.offset_s = self.due_offset_s
+            if arrival_s > due_s:
+                self.late_frames += 1
+            return
+        self.due_offset_s = None
         # Interpolating toward frame k+1 needs it to have arrived: play t_s one period late.
         self._late.append(arrival_s - t_s + self.period_s)
         target = max(self._late)
         if self.offset_s is None or target > self.offset_s:
             self.offset_s = target
-        self.last_arrival_s = arrival_s
 
-    def sample(self, now_s: float) -> tuple[float, np.ndarray] | None:
-        """(stream time, target) to command at ``now_s``; None before the first frame."""
-        if not self.frames or self.offset_s is None:
-            return None
+    def _advance(self, now_s: float) -> float:
+        """tau for ``now_s`` (moves the relaxing offset of arrival-based play-out)."""
+        if self.due_offset_s is not None:
+            self._last_sample_s = now_s
+            return now_s - self.due_offset_s
         if self._last_sample_s is not None:
             dt = max(0.0, now_s - self._last_sample_s)
             floor = max(self._late) if self._late else self.offset_s
             self.offset_s = max(floor, self.offset_s - self.relax * dt)
         self._last_sample_s = now_s
-        tau = now_s - self.offset_s
+        return now_s - self.offset_s
+
+    def _drop_played(self, tau_keep: float) -> None:
+        # keep two frames at or before tau_keep: the tangent at the current segment's start
         frames = self.frames
-        while len(frames) >= 2 and frames[1][0] <= tau:
-            frames.popleft()  # played: frames[0] is now the last frame at or before tau
-        t0, q0 = frames[0]
-        if tau <= t0 or len(frames) == 1:
-            return tau, q0.copy()
-        t1, q1 = frames[1]
-        a = (tau - t0) / (t1 - t0)
+        while len(frames) >= 3 and frames[2][0] <= tau_keep:
+            frames.popleft()
+
+    def _tangent(self, i: int) -> np.ndarray:
+        """Central-difference tangent at frame i (one-sided at the ends; finite where possible)."""
+        f = self.frames
+        back = (f[i][1] - f[i - 1][1]) / (f[i][0] - f[i - 1][0]) if i > 0 else None
+        fwd = (f[i + 1][1] - f[i][1]) / (f[i + 1][0] - f[i][0]) if i + 1 < len(f) else None
+        if back is None or fwd is None:
+            return fwd if back is None else back
+        m = (f[i + 1][1] - f[i - 1][1]) / (f[i + 1][0] - f[i - 1][0])
+        return np.where(np.isfinite(m), m, np.where(np.isfinite(fwd), fwd, back))
+
+    def _at(self, tau: float) -> tuple[np.ndarray, bool]:
+        """(target at tau, True when tau is past the last frame that has arrived: held)."""
+        f = self.frames
+        if tau <= f[0][0]:
+            return f[0][1].copy(), False
+        if tau >= f[-1][0]:
+            return f[-1][1].copy(), tau > f[-1][0]
+        i = 0
+        while f[i + 1][0] <= tau:
+            i += 1
+        (t0, p0), (t1, p1) = f[i], f[i + 1]
+        m0, m1 = self._tangent(i), self._tangent(i + 1)
+        secant = (p1 - p0) / (t1 - t0)
+        m0 = np.where(np.isfinite(m0), m0, secant)
+        m1 = np.where(np.isfinite(m1), m1, secant)
+        return _hermite(t0, p0, m0, t1, p1, m1, tau), False
+
+    def sample(self, now_s: float) -> tuple[float, np.ndarray] | None:
+        """(stream time, target) to command at ``now_s``; None before the first frame."""
+        out = self.sample_motion(now_s, None)
+        return None if out is None else (out[0], out[1])
+
+    def sample_motion(
+        self, now_s: float, dt_s: float | None
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray] | None:
+        """(tau, target, velocity, acceleration) at ``now_s``; the motion from backward differences
+        over ``dt_s`` (zeros when ``dt_s`` is None). None before the first frame."""
+        if not self.frames or self.offset_s is None:
+            return None
+        tau = self._advance(now_s)
+        h = dt_s or 0.0
+        self._drop_played(tau - 2.0 * h)
         with np.errstate(invalid="ignore", over="ignore"):  # inf targets become NaN: held downstream
-            return tau, q0 + a * (q1 - q0)
+            q, held = self._at(tau)
+            if held:
+                self.starved_ticks += 1
+            if not h:
+                z = np.zeros(self.n)
+                return tau, q, z, z
+            q1, _ = self._at(tau - h)
+            q2, _ = self._at(tau - 2.0 * h)
+            v = (q - q1) / h
+            a = (q - 2.0 * q1 + q2) / (h * h)
+        return tau, q, v, a
 
 
 def min_jerk(s: float) -> float:
@@ -194,11 +349,25 @@ def min_jerk(s: float) -> float:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
+def min_jerk_rate(s: float) -> float:
+    """d min_jerk / ds."""
+    s = min(max(s, 0.0), 1.0)
+    return 30.0 * s * s * (1.0 - s) * (1.0 - s)
+
+
 class Supervisor:
     """Start-up ramp, tracking, watchdog and shutdown around one ``SafetyFilter``.
 
     All methods take the host time ``now_s`` explicitly; the control loop calls ``tick`` once
-    per period and sends the returned command to the bus.
+    per period and sends the returned command to the bus. While ramping and tracking the filter
+    follows the target's trajectory (its velocity and acceleration from the timeline).
+
+    Clamps (joint-commands the filter changed) are counted by cause (``clamps_by_cause``:
+    position, velocity, acceleration) and by phase (``clamps_by_phase``): ``ramp`` and
+    ``tracking`` count commands that differ from the target; ``ease`` (watchdog and shutdown,
+    whose own plan is slowed to ``ease_speed_fraction``) counts steps where the unscaled limits
+    had to override that plan (braking from full speed, a position limit). ``clamped`` is the
+    tracking count alone.
     """
 
     def __init__(self, limits: JointLimits, safety: SafetyConfig, dt_s: float) -> None:
@@ -216,6 +385,26 @@ class Supervisor:
         self.nan_held = 0  # joint-commands whose target was NaN/inf
         self.watchdog_trips = 0
         self.phase_counts = {p: 0 for p in PHASES}
+        self.clamps_by_cause = {name: 0 for name in CAUSES.values()}
+        self.clamps_by_phase = {p: 0 for p in CLAMP_PHASES}
+
+    @property
+    def late_frames(self) -> int:
+        """Frames that arrived after their due time (constant-latency play-out)."""
+        return self.timeline.late_frames
+
+    @property
+    def starved_ticks(self) -> int:
+        """Ticks that held the last frame because the next one had not arrived."""
+        return self.timeline.starved_ticks
+
+    def _count_clamps(self, phase: str, codes: np.ndarray) -> int:
+        n = int(np.count_nonzero(codes))
+        if n:
+            self.clamps_by_phase[phase] += n
+            for code, name in CAUSES.items():
+                self.clamps_by_cause[name] += int(np.count_nonzero(codes == code))
+        return n
 
     def start(self, present_rad: np.ndarray, now_s: float) -> None:
         """Begin from the servos' present positions (holding them until the first frame)."""
@@ -226,9 +415,10 @@ class Supervisor:
         """Some joints were re-enabled (fault recovery): continue them from where they are, at rest."""
         self.filter.reset(present_rad, joints=np.asarray(joints))
 
-    def push(self, t_s: float, target_rad: np.ndarray, now_s: float) -> None:
-        """A new frame's target (stream time ``t_s``) arrived at ``now_s``."""
-        self.timeline.push(t_s, target_rad, now_s)
+    def push(self, t_s: float, target_rad: np.ndarray, now_s: float, due_s: float | None = None) -> None:
+        """A new frame's target (stream time ``t_s``) arrived at ``now_s``; ``due_s``: when it is
+        to be presented (``MotionFrame.due_s``; None = play out from the arrival times)."""
+        self.timeline.push(t_s, target_rad, now_s, due_s)
         if self.phase in (WAITING, WATCHDOG):
             self._begin_ramp(now_s)
 
@@ -269,6 +459,7 @@ class Supervisor:
             return self.filter.step(self.filter.q, 1.0)
         if self.phase in (WATCHDOG, SHUTDOWN):
             cmd = self.filter.step(lim.neutral_rad, frac)
+            self._count_clamps("ease", self.filter.hard_cause)
             if self.phase == SHUTDOWN:
                 still = np.abs(self.filter.v) < s.neutral_tolerance_rad / max(self.filter.dt_s, 1e-3)
                 at = np.abs(cmd - lim.neutral_rad) <= s.neutral_tolerance_rad
@@ -281,9 +472,9 @@ class Supervisor:
         if self.phase == DONE:
             return self.filter.step(self.filter.q, frac)
 
-        sampled = self.timeline.sample(now_s)
+        sampled = self.timeline.sample_motion(now_s, self.filter.dt_s)
         assert sampled is not None  # RAMP and TRACK begin with a frame
-        self.tau_s, live = sampled
+        self.tau_s, live, live_v, live_a = sampled
         nonfinite = ~np.isfinite(live)
         self.nan_held += int(nonfinite.sum())
         if self.phase == RAMP:
@@ -291,13 +482,17 @@ class Supervisor:
             if self._ramp_s is None:
                 need = np.abs(safe_live - self._ramp_from) / (frac * lim.max_velocity_rad_s)
                 self._ramp_s = max(s.startup_ramp_s, float(need.max()) * 1.875)  # min-jerk peak speed
-            a = min_jerk((now_s - self._phase_start_s) / self._ramp_s)
+            x = (now_s - self._phase_start_s) / self._ramp_s
+            a = min_jerk(x)
             target = self._ramp_from + a * (safe_live - self._ramp_from)
             target[nonfinite] = np.nan
-            cmd = self.filter.step(target, 1.0)
+            rate = min_jerk_rate(x) / self._ramp_s if x < 1.0 else 0.0
+            velocity = rate * (safe_live - self._ramp_from) + a * live_v
+            cmd = self.filter.step(target, 1.0, velocity, a * live_a)
+            self._count_clamps("ramp", np.where(nonfinite, 0, self.filter.cause))
             if a >= 1.0:
                 self._set_phase(TRACK, now_s)
             return cmd
-        cmd = self.filter.step(live, 1.0)
-        self.clamped += int((self.filter.changed & ~nonfinite).sum())
+        cmd = self.filter.step(live, 1.0, live_v, live_a)
+        self.clamped += self._count_clamps("tracking", np.where(nonfinite, 0, self.filter.cause))
         return cmd

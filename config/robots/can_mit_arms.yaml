@@ -2,6 +2,11 @@
 # Each arm: shoulder pitch, shoulder roll, shoulder yaw, elbow, driven from the arm directions
 # (see speechact.retarget_robot.retarget; angle = sign * scale * source + offset_rad).
 #
+# The right arm's pitch, roll and yaw motors are mounted mirrored (sign: -1), so its limits are
+# the left arm's mirrored: [min, max] -> [-max, -min] (a test checks every example's pairs).
+# Shoulder yaw limits of +-1.2 rad clip hands held in front of the body (the forearm turned in
+# across the chest needs more yaw): widen them where the arm's mechanics allow.
+#
 # The motors' own CAN timeout must be set with the vendor tool to motor_timeout_ms, so that a
 # motor disables by itself when the host dies (the simulated motors honour it).
 # Damiao motors answer on their master id (default: CAN id + 0x10; override with reply_id).
@@ -37,7 +42,7 @@ joints:
      source: {direction: shoulder_yaw, arm: left}}
   - {name: l_elbow,          id: 4, min_rad: 0.0, max_rad: 2.3, neutral_rad: 0.2, kp: 20.0,
      source: {direction: elbow, arm: left}}
-  - {name: r_shoulder_pitch, id: 5, min_rad: -0.8, max_rad: 2.6, sign: -1,
+  - {name: r_shoulder_pitch, id: 5, min_rad: -2.6, max_rad: 0.8, sign: -1,
      source: {direction: shoulder_pitch, arm: right}}
   - {name: r_shoulder_roll,  id: 6, min_rad: -1.6, max_rad: 0.2, neutral_rad: -0.1, sign: -1,
      source: {direction: shoulder_roll, arm: right}}

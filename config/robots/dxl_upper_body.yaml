@@ -9,7 +9,12 @@
 #   jaw X > 0 opens the mouth;
 #   arm directions: shoulder_pitch > 0 raises the arm forward, shoulder_roll > 0 raises it
 #     sideways (away from the body), shoulder_yaw turns the elbow's bending plane, elbow > 0 flexes.
-# Flip `sign` where a servo is mounted the other way round.
+# Flip `sign` where a servo is mounted the other way round, and then mirror that joint's limits
+# ([min, max] -> [-max, -min]; a test checks every example's left/right pairs).
+# Arm angles are retargeted relative to the rest pose, so mirrored human poses give the same
+# angles on both arms here (both arms have the same signs, except the right wrist: sign -1).
+# Shoulder yaw limits of +-1.2 rad clip hands held in front of the body (the forearm turned in
+# across the chest needs more yaw): widen them where the arm's mechanics allow.
 name: dxl_upper_body
 buses:
   dxl:

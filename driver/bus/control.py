@@ -79,6 +79,7 @@ class BusController:
         self._latency_s: deque = deque(maxlen=20000)
         self._period_err_s: deque = deque(maxlen=20000)
         self._tracking_rad: deque = deque(maxlen=20000)
+        self._due_error_s: deque = deque(maxlen=20000)
         self._pending: deque = deque(maxlen=512)
         self.resyncs = 0
         self.settle_s = 1.0
@@ -110,12 +111,22 @@ class BusController:
         self._thread = threading.Thread(target=self._run, name=f"robot-bus-{self.name}", daemon=False)
         self._thread.start()
 
-    def push(self, t_s: float, target_rad: np.ndarray, arrival_s: float, origin_s: float | None) -> None:
-        """Queue one frame's target (this bus's joint order). Never blocks."""
+    def push(
+        self,
+        t_s: float,
+        target_rad: np.ndarray,
+        arrival_s: float,
+        origin_s: float | None,
+        due_s: float | None = None,
+    ) -> None:
+        """Queue one frame's target (this bus's joint order). Never blocks.
+
+        due_s: when the frame is to be presented (``MotionFrame.due_s``, this controller's clock);
+        None = play out from the arrival times."""
         with self._inbox_lock:
             if len(self._inbox) == self._inbox.maxlen:
                 self.dropped_targets += 1
-            self._inbox.append((t_s, np.asarray(target_rad, dtype=np.float64), arrival_s, origin_s))
+            self._inbox.append((t_s, np.asarray(target_rad, dtype=np.float64), arrival_s, origin_s, due_s))
 
     def stop(self) -> None:
         """Begin the shutdown: ease to neutral, then torque off (asynchronous; see ``join``)."""
@@ -153,9 +164,9 @@ class BusController:
                 with self._inbox_lock:
                     batch = list(self._inbox)
                     self._inbox.clear()
-                for t_s, q, arrival, origin in batch:
-                    sup.push(t_s, q, arrival)
-                    self._pending.append((t_s, origin if origin is not None else arrival))
+                for t_s, q, arrival, origin, due in batch:
+                    sup.push(t_s, q, arrival, due)
+                    self._pending.append((t_s, origin if origin is not None else arrival, due))
                 if self._stop.is_set():
                     sup.begin_shutdown(now)
                 easing_out = sup.phase in (SHUTDOWN, DONE)
@@ -184,8 +195,11 @@ class BusController:
                     self._last_cmd = cmd
                 tau = sup.tau_s
                 while self._pending and tau is not None and self._pending[0][0] <= tau + 1e-9:
+                    _, origin, due = self._pending.popleft()
                     with self._state_lock:
-                        self._latency_s.append(w - self._pending.popleft()[1])
+                        self._latency_s.append(w - origin)
+                        if due is not None:
+                            self._due_error_s.append(w - due)
                 if sup.phase != "track" and sup.phase != "ramp":
                     self._pending.clear()
                 present = {}
@@ -318,6 +332,7 @@ class BusController:
             lat = list(self._latency_s)
             per = [abs(x) for x in self._period_err_s]
             trk = list(self._tracking_rad)
+            due = list(self._due_error_s)
         sup = self.supervisor
         return {
             "kind": self.bus.kind,
@@ -326,6 +341,9 @@ class BusController:
             "bus_writes": self.writes,
             "bus_hz": (self.writes - 1) / span if span > 0 else 0.0,
             "clamped": sup.clamped,
+            "clamps": {"by_cause": dict(sup.clamps_by_cause), "by_phase": dict(sup.clamps_by_phase)},
+            "late_frames": sup.late_frames,
+            "starved_ticks": sup.starved_ticks,
             "nan_held": sup.nan_held,
             "limit_violations": self.limit_violations,
             "velocity_violations": self.velocity_violations,
@@ -344,6 +362,13 @@ class BusController:
                 "p50": None if not lat else _pct(lat, 50) * 1e3,
                 "p99": None if not lat else _pct(lat, 99) * 1e3,
                 "n": len(lat),
+            },
+            # first bus write that played a frame with a due time, minus that due time: within
+            # one control period when play-out follows the due times (constant latency)
+            "due_error_ms": {
+                "p50": None if not due else _pct(due, 50) * 1e3,
+                "p99": None if not due else _pct(due, 99) * 1e3,
+                "n": len(due),
             },
             "period_jitter_ms": {
                 "p50": None if not per else _pct(per, 50) * 1e3,

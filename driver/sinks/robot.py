@@ -9,11 +9,13 @@ virtual interface for CAN buses; ``--bus-faults SPEC`` injects faults into them,
 ``speechact.sim.faults``).
 
 Threads: ``write(frame)`` only queues the frame (a full queue drops the oldest). A retarget
-thread turns frames into joint targets (``retarget_robot.retarget``; arm directions need joint
-positions, from the frame or the body model's fast FK ``speechact.model.body.skeleton``) and hands
+thread turns frames into joint targets (``retarget_robot.retarget``; arm directions from the
+pose's rotations and the body model's rest skeleton, ``speechact.model.body.skeleton``) and hands
 each bus's share to its ``BusController`` (``driver.bus.control``), whose thread runs the safety
-supervisor and writes the bus at ``control_hz``. ``close()`` eases every bus to neutral,
-disables torque, and joins all threads with timeouts.
+supervisor and writes the bus at ``control_hz``. Frames with ``MotionFrame.due_s`` (a
+constant-latency stream) are played out at exactly their due times: the command at wall time t
+is the pose of audio time t - L (see ``retarget_robot.safety.Timeline``). ``close()`` eases every
+bus to neutral, disables torque, and joins all threads with timeouts.
 
 Without argparse (tests, the demo)::
 
@@ -29,9 +31,12 @@ Without argparse (tests, the demo)::
 
 ``stats()["top_level"]`` holds the keys that ``run_stream`` copies to the top of the stats JSON:
 ``bus_writes``, ``bus_hz`` (the slowest bus), ``clamped`` (joint-commands changed by the safety
-filter while tracking), ``limit_violations`` (commands outside the limits that reached a bus:
-always 0), ``faults`` (by kind, all buses), ``latency_ms`` {p50, p99} from ``MotionFrame.origin_s``
-(or the frame's arrival at the sink when None) to the first bus write that plays that frame.
+filter while tracking), ``clamps`` ({by_cause: position/velocity/acceleration, by_phase:
+ramp/tracking/ease}, all buses; see ``retarget_robot.safety.Supervisor``), ``limit_violations``
+(commands outside the limits that reached a bus: always 0), ``faults`` (by kind, all buses),
+``latency_ms`` {p50, p99} from ``MotionFrame.origin_s`` (or the frame's arrival at the sink when
+None) to the first bus write that plays that frame. Per bus, ``late_frames`` / ``starved_ticks``
+(frames after their due time, ticks that held for a late frame) and ``due_error_ms``.
 """
 
 from __future__ import annotations
@@ -253,9 +258,8 @@ def guard_target(bus: Bus):
 def frame_targets(retargeter: Retargeter, frame: MotionFrame, skeleton: Skeleton | None = None) -> np.ndarray:
     """One frame's joint targets (YAML order, before safety). Any failure gives NaN (= hold).
 
-    Joint positions come from the frame, or from ``skeleton.forward`` (the body model's
-    forward kinematics, ``speechact.model.body.skeleton``) when the robot maps arm directions
-    and the frame has none.
+    Arm directions come from the frame's rotations and the retargeter's rest skeleton; joint
+    positions are only computed (``skeleton.forward``) for a retargeter that asks for them.
     """
     try:
         joints = frame.joints
@@ -305,7 +309,7 @@ class RobotSink:
         self._betas = np.zeros(10) if betas is None else np.asarray(betas, dtype=np.float64)
         self._skeleton: Skeleton | None = None
         self._clock = clock
-        self.retargeter = Retargeter(robot)
+        self.retargeter: Retargeter | None = None  # built in open(), with the body's rest skeleton
         self.controllers: dict[str, BusController] = {}
         self._index: dict[str, np.ndarray] = {}
         self.mocks: dict[str, object] = {}
@@ -330,11 +334,13 @@ class RobotSink:
         """Start the mocks (``--bus mock``), open every bus, enable torque, start the threads."""
         if self._opened:
             return
-        if self.retargeter.needs_joint_positions and self._skeleton is None:
+        if self.robot.needs_joint_positions and self._skeleton is None:
             from speechact.model.body.models import load_body_model
 
             body = self._body_model = self._body_model or load_body_model()
             self._skeleton = skeleton_from_body(body, self._betas)
+        if self.retargeter is None:
+            self.retargeter = Retargeter(self.robot, rest=self._skeleton)
         if self._given_buses is not None:
             buses, self.mocks = dict(self._given_buses), {}
         else:
@@ -454,7 +460,7 @@ class RobotSink:
                 with self._lock:
                     self._retarget_s.append(time.perf_counter() - t0)
                 for bname, ctrl in self.controllers.items():
-                    ctrl.push(frame.t_s, q[self._index[bname]], arrival, frame.origin_s)
+                    ctrl.push(frame.t_s, q[self._index[bname]], arrival, frame.origin_s, frame.due_s)
 
     # ----------------------------------------------------------------- state
     def take_messages(self) -> list[str]:
@@ -490,10 +496,16 @@ class RobotSink:
             for k, v in s["recoveries"].items():
                 recoveries[k] = recoveries.get(k, 0) + v
         lat = [x for c in self.controllers.values() for x in c.latencies_s()]
+        clamps = {"by_cause": {}, "by_phase": {}}
+        for st in per.values():
+            for group in ("by_cause", "by_phase"):
+                for k, v in st["clamps"][group].items():
+                    clamps[group][k] = clamps[group].get(k, 0) + v
         top = {
             "bus_writes": sum(s["bus_writes"] for s in per.values()),
             "bus_hz": min((s["bus_hz"] for s in per.values()), default=0.0),
             "clamped": sum(s["clamped"] for s in per.values()),
+            "clamps": clamps,
             "limit_violations": sum(s["limit_violations"] for s in per.values()),
             "faults": faults,
             "recoveries": recoveries,
@@ -507,6 +519,8 @@ class RobotSink:
             "frames_in": self.frames_in,
             "frames_dropped": self.frames_dropped,
             "nonfinite_targets": self.nonfinite_targets,
+            "late_frames": sum(s["late_frames"] for s in per.values()),
+            "starved_ticks": sum(s["starved_ticks"] for s in per.values()),
             "retarget_ms": _pct_ms(retarget_s),
             "buses": per,
             "close_error": self.close_error,
@@ -528,7 +542,12 @@ class RobotSink:
             if h != "ok"
         ]
         nf = sum(top["faults"].values())
-        line = f"robot {phases} {hz:.0f}Hz lat {lat_s} clamp {top['clamped']} faults {nf}"
+        cause, phase = top["clamps"]["by_cause"], top["clamps"]["by_phase"]
+        clamp = (
+            f"clamp {top['clamped']} (pos {cause.get('position', 0)} vel {cause.get('velocity', 0)} "
+            f"acc {cause.get('acceleration', 0)}; ramp {phase.get('ramp', 0)} ease {phase.get('ease', 0)})"
+        )
+        line = f"robot {phases} {hz:.0f}Hz lat {lat_s} {clamp} faults {nf}"
         for name, s in per.items():  # a lost port or a stopped loop outranks everything else
             if s["link"]:
                 line += f" [{name}: {s['link']}]"

@@ -95,17 +95,57 @@ def test_direction_mapping_inverts_the_arm_model(pitch, roll, yaw, elbow, torso_
         assert a["shoulder_yaw"] == pytest.approx(yaw, abs=1e-6)
 
 
+ARMS_POSE = dict(
+    L_Shoulder=[0.3, 0.4, -0.9],
+    L_Elbow=[0.2, -1.1, 0.1],
+    R_Shoulder=[-0.2, 0.1, 1.0],
+    R_Elbow=[0.1, 0.7, 0.0],
+)
+ARM_PARTS = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
+
+
 def test_torso_frame_comes_from_the_spine_rotations(dxl):
-    """Turning the whole body (pelvis) and its joint positions together leaves the arm angles unchanged."""
+    """Turning the whole body (pelvis) or the upper spine (Spine3, where the collars hang) leaves
+    the arm angles unchanged: they are read in the torso frame."""
     rt = Retargeter(dxl)
-    arms = ((0.5, 0.3, 0.2, 1.0), (0.2, 0.4, -0.3, 0.8))
-    base = rt.as_dict(rt(_pose(), _joints_with_arms(*arms)))
+    base = rt.as_dict(rt(_pose(**ARMS_POSE)))
     turn = Rotation.from_rotvec([0.1, 0.8, -0.2])
     rt.reset()
-    turned = rt.as_dict(rt(_pose(Pelvis=turn.as_rotvec()), _joints_with_arms(*arms, torso=turn.as_matrix())))
+    turned = rt.as_dict(rt(_pose(Pelvis=turn.as_rotvec(), **ARMS_POSE)))
+    rt.reset()
+    bent = rt.as_dict(rt(_pose(Spine3=turn.as_rotvec(), **ARMS_POSE)))
     for name in base:
         if "shoulder" in name or "elbow" in name:
             assert turned[name] == pytest.approx(base[name], abs=1e-6), name
+            assert bent[name] == pytest.approx(base[name], abs=1e-6), name
+
+
+def test_arm_directions_follow_the_rest_relative_segments(dxl):
+    """The angles are those of the arm chain that reproduces the rotated symmetric rest segments."""
+    from speechact.model.body.skeleton import default_skeleton
+    from speechact.retarget_robot.retarget import symmetric_rest_directions
+
+    rt = Retargeter(dxl)
+    p = _pose(**ARMS_POSE)
+    q = rt.as_dict(rt(p))
+    rest = symmetric_rest_directions(default_skeleton())
+    local = Rotation.from_rotvec(p.reshape(-1, 3)).as_matrix()
+    for arm, side, mirror in (("left", "L", np.eye(3)), ("right", "R", np.diag([-1.0, 1.0, 1.0]))):
+        r_up = local[layout.JOINT_INDEX[f"{side}_Collar"]] @ local[layout.JOINT_INDEX[f"{side}_Shoulder"]]
+        r_fore = r_up @ local[layout.JOINT_INDEX[f"{side}_Elbow"]]
+        u, f = mirror @ r_up @ rest[arm][0], mirror @ r_fore @ rest[arm][1]
+        pre = side.lower()
+        ru, rf = arm_rotation(*(q[f"{pre}_{k}"] for k in ARM_PARTS))
+        np.testing.assert_allclose(ru @ DOWN, u, atol=1e-9)
+        np.testing.assert_allclose(rf @ DOWN, f, atol=1e-9)
+
+
+def test_zero_pose_gives_the_same_angles_on_both_arms(dxl):
+    """The bundled body's rest skeleton is asymmetric (read from joint positions: l_elbow 22.7 deg,
+    r_elbow 6.9 deg at the zero pose); rest-relative retargeting gives both arms the same angles."""
+    q = Retargeter(dxl).as_dict(Retargeter(dxl)(_pose()))
+    for part in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow"):
+        assert q[f"l_{part}"] == pytest.approx(q[f"r_{part}"], abs=1e-9), part
 
 
 def test_singular_poses_hold_instead_of_jumping():
@@ -136,9 +176,9 @@ def test_non_finite_input_gives_nan_only_where_it_matters(dxl):
     q = rt.as_dict(rt(p, _joints_with_arms((0.3,) * 4, (0.3,) * 4)))
     assert np.isnan(q["mouth"])
     assert np.isfinite(q["neck_pan"]) and np.isfinite(q["l_elbow"])
-    j = _joints_with_arms((0.3,) * 4, (0.3,) * 4)
-    j[layout.JOINT_INDEX["L_Wrist"]] = np.inf
-    q = rt.as_dict(rt(_pose(), j))
+    p = _pose(L_Shoulder=[0.1, 0.2, -0.8], R_Shoulder=[0.1, -0.2, 0.8])
+    p[layout.joint_slice("L_Elbow")] = np.inf  # arm directions come from the rotations
+    q = rt.as_dict(rt(p))
     assert np.isnan(q["l_elbow"]) and np.isfinite(q["r_elbow"])
 
 
@@ -166,10 +206,12 @@ def test_mirrored_take_swaps_left_and_right(dxl):
     b = np.array([rtm(mp[i], mj[i]) for i in range(len(poses))])
     names = list(dxl.joint_names)
     np.testing.assert_allclose(a[:, names.index("neck_pan")], -b[:, names.index("neck_pan")], atol=1e-6)
-    # The SMPL-X rest skeleton is not exactly symmetric (bone directions differ by ~0.1 rad
-    # left to right), so mirrored arms agree in shape, not to the last digit; a sign error in the
-    # mirroring would anti-correlate them.
-    for part in ("shoulder_pitch", "shoulder_roll", "elbow"):
-        left, right = a[:, names.index(f"l_{part}")], b[:, names.index(f"r_{part}")]
-        assert np.corrcoef(left, right)[0, 1] > 0.95, part
-        assert np.abs(left - right).mean() < 0.3, part
+    # Rest-relative (symmetric rest segments): mirrored poses give the mirrored arm's angles,
+    # exactly (float64 rounding through a few 3x3 products and inverse trig: 1e-9 is ample),
+    # shoulder yaw included; the dxl description gives both arms the same signs.
+    for part in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow"):
+        for x, y in (("l", "r"), ("r", "l")):
+            np.testing.assert_allclose(
+                a[:, names.index(f"{x}_{part}")], b[:, names.index(f"{y}_{part}")], atol=1e-9, err_msg=part
+            )
+    assert a[:, names.index("l_shoulder_yaw")].std() > 0.05  # the take really moves it
