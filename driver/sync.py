@@ -58,22 +58,36 @@ DRAIN_EXTRA_S = 1.0  # at a normal end the release thread presents what is left:
 STOP_TIMEOUT_S = 2.0
 
 
-def algorithmic_latency_s(meta) -> float:
+def algorithmic_latency_s(meta, vad_window_samples: int | None = None) -> float:
     """The engine's built-in latency for a model (``runtime.ModelMeta``), in seconds: the most any
     frame's audio start precedes the arrival of the last sample its window needs (frame n of code
     window k is handed on once the MFCC frame of window k + d's last frame is complete, d the
-    model's ``lookahead_windows``). About window (133 ms) + MFCC lookahead + d windows; exact over
-    the framing's period (the MFCC centres are rounded to whole samples)."""
+    model's ``lookahead_windows``, and, with a voice-activity detector of ``vad_window_samples``
+    windows, once the detector has scored that frame too). About window (133 ms) + MFCC
+    lookahead + d windows; exact over the framings' period (MFCC centres are rounded to whole
+    samples, detector windows end where they end)."""
     w_m, d, cfg = int(meta.w_m), int(meta.lookahead_windows), meta.features
     fps = 30
-    period_windows = math.lcm(fps, w_m) // w_m  # the frame centres repeat every 30 frames
+    period_frames = math.lcm(fps, w_m)  # the MFCC frame centres repeat every 30 frames
+    if vad_window_samples:  # detector windows: every lcm(W, 16000 / 30 * k) samples
+        w = int(vad_window_samples)
+        period_frames = math.lcm(period_frames, fps * w // math.gcd(fps * w, SAMPLE_RATE_HZ))
     worst = 0.0
-    for k in range(period_windows):
+    for k in range(period_frames // w_m):
         first = k * w_m  # the window's first frame waits longest
-        last_needed = (k + d) * w_m + w_m - 1  # the last frame of window k + d
-        ready_s = (frame_last_sample(last_needed, cfg) + 1) / SAMPLE_RATE_HZ
-        worst = max(worst, ready_s - first / fps)
+        last = (k + d) * w_m + w_m - 1  # the last frame of window k + d
+        ready = frame_last_sample(last, cfg) + 1  # samples needed
+        if vad_window_samples:  # the detector scores frame n once 16000 (n + 1) <= 30 W windows
+            windows = -(-(SAMPLE_RATE_HZ * (last + 1)) // (fps * w))
+            ready = max(ready, windows * w)
+        worst = max(worst, ready / SAMPLE_RATE_HZ - first / fps)
     return worst
+
+
+def engine_latency_s(engine) -> float:
+    """``algorithmic_latency_s`` for a ``MotionEngine`` (its model and its detector, if any)."""
+    vad = getattr(engine, "_vad", None)
+    return algorithmic_latency_s(engine.meta, getattr(vad, "window_samples", None))
 
 
 @dataclass(frozen=True)
@@ -96,9 +110,9 @@ class PlaybackDelay:
         }
 
 
-def playback_delay(meta, block_ms: float, *, margin_ms: float = MARGIN_MS) -> PlaybackDelay:
-    """L for a model and an audio block size: algorithmic latency + one block + the margin."""
-    alg = algorithmic_latency_s(meta)
+def playback_delay(engine, block_ms: float, *, margin_ms: float = MARGIN_MS) -> PlaybackDelay:
+    """L for an engine and an audio block size: algorithmic latency + one block + the margin."""
+    alg = engine_latency_s(engine)
     block_s, margin_s = float(block_ms) / 1e3, float(margin_ms) / 1e3
     return PlaybackDelay(alg + block_s + margin_s, alg, block_s, margin_s)
 
@@ -498,7 +512,7 @@ def _device(spec: str | None):
 
 def session_from_args(
     args,
-    meta,
+    engine,
     *,
     block_ms: float,
     paced: bool,
@@ -508,7 +522,7 @@ def session_from_args(
 ) -> SyncSession | None:
     """The stream's ``SyncSession`` from the options, or None (not paced, ``--delay-ms off``).
 
-    meta: the model's metadata (L's algorithmic part). play_auto: with neither --play nor
+    engine: the ``MotionEngine`` (L's algorithmic part). play_auto: with neither --play nor
     --no-play, play when an output device exists (demo, say); else only with --play or
     --play-device. Prints L and the playback choice on ``out``."""
     from speechact.model.errors import InputError
@@ -527,10 +541,10 @@ def session_from_args(
             raise InputError("--play needs a playback delay: drop --delay-ms off")
         return None
     if delay is None:
-        pd = playback_delay(meta, block_ms)
+        pd = playback_delay(engine, block_ms)
     else:
         pd = PlaybackDelay(delay / 1e3)
-        floor_s = algorithmic_latency_s(meta) + block_ms / 1e3
+        floor_s = engine_latency_s(engine) + block_ms / 1e3
         if pd.delay_s < floor_s:
             print(
                 f"warning: --delay-ms {delay:g} is below the pipeline's own latency "

@@ -13,12 +13,14 @@ import sys
 from importlib import resources
 from pathlib import Path
 
+from speechact.driver import sync
 from speechact.driver.commands.options import add_expressiveness_argument
 from speechact.model.errors import InputError
 
 DEMO_SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"
 DEMO_ROBOT = "dxl_upper_body.yaml"
 DEFAULT_PORT = 8080
+BLOCK_MS = 20.0
 
 DESCRIPTION = """\
 Run the whole pipeline on the bundled model and a bundled public-domain speech clip:
@@ -26,6 +28,8 @@ speech -> SpeechAct (ONNX on the CPU) -> the example Dynamixel upper body on a s
 (the real dynamixel-sdk driver talking Protocol 2.0 to a mock chain) and the live viewer.
 
 Open the printed viewer address in a browser to watch the skeleton and the robot's joints.
+The speech plays on the output device (when there is one) delayed by the pipeline's latency L,
+so that the sound, the viewer and the robot arrive together.
 Ctrl-C stops at any time; the simulated servos return to neutral with torque off either way.
 """
 
@@ -35,6 +39,7 @@ examples:
   speechact demo --audio mic            your own voice (needs a microphone and PortAudio)
   speechact demo --audio talk.wav --seconds 20 --stats-json stats.json
   speechact demo --no-viewer --seconds 5
+  speechact demo --no-play              silent (the speech is not played)
 """
 
 
@@ -80,6 +85,7 @@ def register(sub) -> None:
     p.add_argument("--stats-json", metavar="PATH", help="write the stream's stats as JSON")
     p.add_argument("--fast", action="store_true", help="do not pace a file in real time")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    sync.add_arguments(p, play_default="default: on when there is an output device")
     p.set_defaults(func=run)
 
 
@@ -100,8 +106,24 @@ def summary_lines(stats: dict, record: Path) -> list[str]:
         f"robot bus    {stats.get('bus_writes', 0)} sync writes at {_fmt(stats.get('bus_hz'), ' Hz')}, "
         f"{stats.get('clamped', 0)} commands clamped by the safety filter, "
         f"{stats.get('limit_violations', 0)} limit violations, faults: {faults or 'none'}",
+        sync_line(stats),
         f"recording    {record}",
     ]
+
+
+def sync_line(stats: dict) -> str:
+    """The summary's constant-latency line (the stats of ``speechact.driver.sync``)."""
+    s = stats.get("sync")
+    if not s:
+        return "sync         off (frames presented as they come)"
+    line = f"sync         playback delay {_fmt(s.get('playback_delay_ms'), ' ms', 0)}"
+    if "release" in s:
+        rel = s["release"]
+        p99 = _fmt(rel["release_jitter_ms"].get("p99"), " ms")
+        line += f", {rel['late_frames']} late frames, release jitter p99 {p99}"
+    play = s.get("playback")
+    line += ", speech played" if play is not None else ", speech not played"
+    return line
 
 
 def run(args) -> int:
@@ -117,8 +139,7 @@ def run(args) -> int:
     audio_spec = args.audio or str(bundled_speech())
     runner = open_runner(Path(args.model) if args.model else None, threads=1)
     engine = MotionEngine(runner, expressiveness=args.expressiveness)
-    audio = open_audio_source(audio_spec, 20.0, realtime=not args.fast)
-    source = EngineSource(audio, engine)
+    audio = open_audio_source(audio_spec, BLOCK_MS, realtime=not args.fast)
     record = Path(args.record).resolve()
     sinks: list = [NpzRecorder(record)]
     robot, cleanup = make_robot_sink(bundled_robot(), bus_spec="mock")
@@ -139,6 +160,19 @@ def run(args) -> int:
             robot_sinks=[robot],
         )
         sinks.append(viewer)
+    try:
+        session = sync.session_from_args(
+            args,
+            engine,
+            block_ms=BLOCK_MS,
+            paced=not args.fast,
+            released=sinks[2:],  # the viewer: presented at due_s; the recorder and robot take frames at once
+            play_auto=True,
+        )
+    except BaseException:
+        audio.close()
+        raise
+    source = EngineSource(audio if session is None else session.tap(audio), engine)
     print(f"speech: {audio_spec}", file=sys.stderr)
     meta = runner.meta
     where = getattr(runner, "model_dir", None) or "bundled"
@@ -155,6 +189,7 @@ def run(args) -> int:
             duration_s=args.seconds,
             status_every_s=None if args.quiet else 0.5,
             stats_json=args.stats_json,
+            sync=session,
         )
     finally:
         cleanup()

@@ -108,7 +108,7 @@ def run(args) -> int:
         try:
             session = sync.session_from_args(
                 args,
-                source.engine.meta,
+                source.engine,
                 block_ms=args.block_ms,
                 paced=not args.fast,
                 released=avatars,
