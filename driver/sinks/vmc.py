@@ -11,11 +11,17 @@ receivers from timing out):
   Unity ``HumanBodyBones`` name (``UNITY_BONES``): the bone's *local* position (m) and *local*
   rotation relative to its parent. ``Hips`` carries the pelvis' world position (rest pelvis +
   ``trans``; BEAT2's floor is y = 0) and the global orientation.
-- ``/VMC/Ext/Blend/Val <name> <value>``: ``A`` (VRM mouth-open preset) =
-  clip(jaw opening / ``JAW_OPEN_FULL_RAD``, 0, 1), where the jaw opening is the x component of
-  the jaw's axis-angle (positive x rotation drops the chin); then the first
-  ``expression_blendshapes`` FLAME expression coefficients, unscaled, as ``FLAME_Exp00``, ...
-  (for avatars that carry FLAME-basis blendshapes; other receivers ignore unknown names).
+- ``/VMC/Ext/Blend/Val <name> <value>``, in this order: VRM's vowel presets ``A``, ``I``,
+  ``U``, ``E``, ``O`` = the frame's ``visemes`` (``speechact.model.face_live``: a causal formant
+  analysis of the speech, each in [0, 1], zeros in silence); a frame without visemes (replayed
+  motion) sends ``A`` = clip(jaw opening / ``JAW_OPEN_FULL_RAD``, 0, 1), the jaw opening being
+  the x component of the jaw's axis-angle (positive x rotation drops the chin), and 0 for the
+  others. Then ``Blink_L``, ``Blink_R`` = the frame's eyelid closure (0 open .. 1 closed; 0
+  without a face stage). Then the first ``expression_blendshapes`` FLAME expression
+  coefficients, unscaled, as ``FLAME_Exp00``, ... (for avatars that carry FLAME-basis
+  blendshapes; other receivers ignore unknown names).
+- Gaze travels in the bones: ``LeftEye``/``RightEye`` carry the SMPL-X eye joints' rotations,
+  which the face stage points at the listener (VRM avatars with bone-type look-at follow them).
 - ``/VMC/Ext/Blend/Apply`` after the values.
 
 Coordinate conversion, SMPL-X -> Unity. SMPL-X is right-handed with x to the body's left,
@@ -49,7 +55,7 @@ from scipy.spatial.transform import Rotation
 from speechact.model.body import layout
 from speechact.model.body.skeleton import Skeleton, default_skeleton
 from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
+from speechact.model.frame import VISEME_NAMES, MotionFrame
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 39539
@@ -127,8 +133,14 @@ def unity_local_rotations(skeleton: Skeleton, poses: np.ndarray) -> np.ndarray:
 
 def blendshapes(frame: MotionFrame, n_expressions: int) -> list[tuple[str, float]]:
     """The blendshape values sent for ``frame`` (see the module docstring)."""
-    jaw_open_rad = float(frame.poses[layout.JAW][0])
-    out = [("A", float(np.clip(jaw_open_rad / JAW_OPEN_FULL_RAD, 0.0, 1.0)))]
+    if frame.visemes is not None:
+        vowels = np.clip(np.asarray(frame.visemes, np.float64), 0.0, 1.0).tolist()
+    else:
+        jaw_open_rad = float(frame.poses[layout.JAW][0])
+        vowels = [float(np.clip(jaw_open_rad / JAW_OPEN_FULL_RAD, 0.0, 1.0))] + [0.0] * 4
+    out = list(zip(VISEME_NAMES, vowels))
+    blink = (0.0, 0.0) if frame.blink is None else np.clip(np.asarray(frame.blink, np.float64), 0.0, 1.0)
+    out += [("Blink_L", float(blink[0])), ("Blink_R", float(blink[1]))]
     out += [(f"FLAME_Exp{k:02d}", float(frame.expressions[k])) for k in range(n_expressions)]
     return out
 

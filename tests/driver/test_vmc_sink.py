@@ -22,6 +22,8 @@ from speechact.model.frame import MotionFrame
 from tests.conftest import TAKE1
 
 TIMEOUT_S = 5.0
+# VRM 0.x BlendShapePreset names of the face (the vowels, then the eyelids), in send order.
+BLEND_FACE = ("A", "I", "U", "E", "O", "Blink_L", "Blink_R")
 
 # Unity's HumanBodyBones names (UnityEngine.HumanBodyBones), written out independently of the sink.
 HUMAN_BODY_BONES = set(
@@ -181,20 +183,82 @@ def test_real_take_valid_bones_unit_quaternions_blendshapes(sink, receiver):
         got, want = np.array(bones[name][3:]), expect[layout.JOINT_INDEX[smplx]]
         assert min(np.abs(got - want).max(), np.abs(got + want).max()) < 1e-6, name  # q and -q agree
 
-    # Blendshapes: A from the jaw in [0, 1] and then Apply, within each cycle.
+    # Blendshapes of a frame without a face stage (replayed motion): A from the jaw in [0, 1],
+    # the other vowels and the blinks 0, the FLAME coefficients, then Apply, within each cycle.
     start = max(
         i for i, (a, args) in enumerate(msgs) if a == "/VMC/Ext/T" and args[0] == pytest.approx(last_t)
     )
     cycle = msgs[start:]
     vals = [args for a, args in cycle if a == "/VMC/Ext/Blend/Val"]
     names = [v[0] for v in vals]
-    assert names[0] == "A" and names[1:11] == [f"FLAME_Exp{k:02d}" for k in range(10)]
+    assert names[:7] == list(BLEND_FACE) and names[7:17] == [f"FLAME_Exp{k:02d}" for k in range(10)]
     a_value = vals[0][1]
     jaw_open = frames[59].poses[layout.JAW][0]
     assert 0.0 <= a_value <= 1.0 and a_value == pytest.approx(min(jaw_open / 0.05, 1.0), abs=1e-6)
-    assert vals[1][1] == pytest.approx(frames[59].expressions[0], abs=1e-6)
+    assert [v[1] for v in vals[1:7]] == [0.0] * 6
+    assert vals[7][1] == pytest.approx(frames[59].expressions[0], abs=1e-6)
     i_apply = next(i for i, (a, _) in enumerate(cycle) if a == "/VMC/Ext/Blend/Apply")
     assert max(i for i, (a, _) in enumerate(cycle) if a == "/VMC/Ext/Blend/Val") < i_apply
+
+
+def _cycles(msgs) -> dict[float, list[tuple[str, tuple]]]:
+    """Complete message cycles by their /VMC/Ext/T stamp (the last one of each stamp)."""
+    out, cur = {}, None
+    for a, args in msgs:
+        if a == "/VMC/Ext/T":
+            cur = [(a, args)]
+        elif cur is not None:
+            cur.append((a, args))
+            if a == "/VMC/Ext/Blend/Apply":
+                out[round(cur[0][1][0], 4)] = cur
+                cur = None
+    return out
+
+
+def test_visemes_blinks_and_eye_bones_decoded_from_the_osc_stream(receiver):
+    """Real speech and real motion through the face stage, sent as VMC, decoded by python-osc's
+    server: the vowel presets, the blinks and the eye bones carry the frames' values."""
+    from speechact.driver.audio import load_audio_16k
+    from speechact.model.face_live import FaceLive
+
+    face = FaceLive(seed=0)
+    face.feed(load_audio_16k(TAKE1.with_suffix(".wav")))
+    frames = face.apply([b[0] for b in MotionFileSource(TAKE1.with_suffix(".npz"), realtime=False).frames()])
+    sink = VmcSink("127.0.0.1", receiver.port, rate_hz=240.0, expression_blendshapes=0)
+    sink.open()
+    try:
+        for f in frames:
+            sink.write(f)
+            time.sleep(1 / 120)
+        receiver.wait_for(has_cycle(frames[-1].t_s))
+    finally:
+        sink.close()
+    cycles = _cycles(receiver.snapshot())
+    by_t = {round(f.t_s, 4): f for f in frames}
+    got = [(by_t[t], c) for t, c in cycles.items() if t in by_t]
+    assert len(got) >= 0.5 * len(frames), f"{len(got)} of {len(frames)} frames arrived"
+    vis, blink = [], []
+    for f, cycle in got:
+        vals = [args for a, args in cycle if a == "/VMC/Ext/Blend/Val"]
+        assert [v[0] for v in vals] == list(BLEND_FACE)
+        values = np.array([v[1] for v in vals])
+        np.testing.assert_allclose(values[:5], f.visemes, atol=1e-6)  # float32 on the wire
+        np.testing.assert_allclose(values[5:], f.blink, atol=1e-6)
+        vis.append(values[:5])
+        blink.append(values[5])
+        bones = {args[0]: args[1:] for a, args in cycle if a == "/VMC/Ext/Bone/Pos"}
+        aa = default_skeleton().true_axis_angle(f.poses)
+        for bone, joint in (("LeftEye", "L_Eye"), ("RightEye", "R_Eye")):
+            want = Rotation.from_rotvec(aa[layout.JOINT_INDEX[joint]]).as_quat() * [1, -1, -1, 1]
+            q = np.array(bones[bone][3:])
+            assert min(np.abs(q - want).max(), np.abs(q + want).max()) < 1e-6, bone
+    vis, blink = np.array(vis), np.array(blink)
+    # Speech: every vowel preset is used, several of them lead somewhere; the eyes close.
+    assert (vis.max(axis=0) > 0.2).all(), vis.max(axis=0)
+    assert len(set(np.argmax(vis[vis.sum(1) > 0.3], axis=1).tolist())) >= 3
+    assert blink.max() > 0.8
+    eye_deg = np.degrees([np.linalg.norm(f.poses[layout.joint_slice("L_Eye")]) for f, _ in got])
+    assert eye_deg.max() > 1.0  # the gaze moves (saccades, drift): not the model's fixed eyes
 
 
 def test_keeps_sending_the_last_frame_at_the_rate(receiver):
