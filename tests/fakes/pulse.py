@@ -7,7 +7,8 @@ native-protocol socket there (no TCP, no D-Bus, no autospawn), and stops it when
 It serves:
 
 - a **virtual speaker**: a null sink, ``speechact_speaker``, whose monitor
-  (``speechact_speaker.monitor``) records what was played into it;
+  (``speechact_speaker.monitor``; the ALSA/PortAudio input ``speechact_speaker_monitor``)
+  records what was played into it;
 - a **virtual microphone**: ``speechact_mic``, a source that hears whatever is played into the
   null sink ``speechact_mic_feed``. ``feed(wav)`` plays a file there with ``paplay``; the null
   sink consumes it on its own timer, so the microphone delivers it paced in real time, as a
@@ -17,8 +18,9 @@ PortAudio, as Debian builds it (``libportaudio2``), talks ALSA only; ALSA's ``pu
 (``libasound2-plugins``) connects ALSA clients to a PulseAudio server. ``env`` (for a
 subprocess) or ``activate()`` (for this process) points clients at the private server
 (``PULSE_SERVER``) and gives ALSA a configuration (``ALSA_CONFIG_PATH``: the system's, plus one
-file here) whose ``default`` PCM is that server and which adds two named PCMs, ``speechact_mic``
-and ``speechact_speaker``: PortAudio lists them as devices of those names.
+file here) whose ``default`` PCM is that server and which adds named PCMs, ``speechact_mic``,
+``speechact_speaker`` and ``speechact_speaker_monitor``: PortAudio lists them as devices of
+those names.
 
 Where the tools are missing the fixture skips the test, except under CI (the ``CI`` environment
 variable set, as ``.ci/run`` does): there it fails and says which Debian package to install
@@ -41,6 +43,8 @@ DEBIAN_PACKAGES = "pulseaudio pulseaudio-utils libasound2-plugins"
 MIC = "speechact_mic"
 SPEAKER = "speechact_speaker"
 MIC_FEED = "speechact_mic_feed"
+# An input device (ALSA PCM) that records what the virtual speaker plays.
+SPEAKER_MONITOR = "speechact_speaker_monitor"
 # The virtual devices' own format: a common USB-microphone / onboard-codec rate, so the path
 # from the device to 16 kHz is a real rate conversion somewhere (PulseAudio's or ours).
 DEVICE_RATE_HZ = 48000
@@ -59,6 +63,7 @@ pcm.!default {{ type pulse; hint {{ show on; description "private PulseAudio (de
 ctl.!default {{ type pulse }}
 pcm.{MIC} {{ type pulse; device "{MIC}"; hint {{ show on; description "virtual microphone" }} }}
 pcm.{SPEAKER} {{ type pulse; device "{SPEAKER}"; hint {{ show on; description "virtual speaker" }} }}
+pcm.{SPEAKER_MONITOR} {{ type pulse; device "{SPEAKER}.monitor"; hint {{ show on; description "monitor" }} }}
 """
 
 
@@ -81,6 +86,7 @@ class VirtualAudio:
 
     mic = MIC
     speaker = SPEAKER
+    speaker_monitor = SPEAKER_MONITOR
     rate_hz = DEVICE_RATE_HZ
 
     def __init__(self, root: Path) -> None:

@@ -1,0 +1,162 @@
+"""Playback against the virtual speaker of a private PulseAudio (tests/fakes/pulse.py).
+
+Real speech is pushed in 20 ms blocks paced in real time, with arrival times on the monotonic
+clock; the virtual speaker's monitor is recorded through PortAudio (its blocks timed from the
+ADC time PortAudio gives, as ``MicAudioSource`` does), and cross-correlation finds where the
+speech landed on the monotonic clock. It must land at arrival + delay_s.
+
+Tolerance, derived: the playback fills 10 ms output buffers (OUTPUT_BLOCK_S) at positions
+taken from PortAudio's DAC time, so one buffer of error is possible; the recorder's timeline
+comes from its 10 ms blocks' ADC times (their median), so another block; and 5 ms for
+the null sink's rendering granularity and PulseAudio's latency reports. 25 ms in all, below
+the device's output latency (50-60 ms measured here), so a playback that ignored the output
+latency fails.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from speechact.driver.audio import MicAudioSource, load_audio_16k
+from speechact.driver.playback import OUTPUT_BLOCK_S, Playback
+from speechact.model.errors import InputError
+from speechact.model.features import SAMPLE_RATE_HZ
+from tests.conftest import DATA
+from tests.fakes.pulse import pulse_audio_module  # noqa: F401
+
+SPEECH = DATA / "2_scott_0_3_3_s10-20.wav"
+REC_BLOCK_MS = 10.0
+TOLERANCE_S = OUTPUT_BLOCK_S + REC_BLOCK_MS / 1000 + 0.005
+PUSH_BLOCK = 320  # 20 ms
+
+
+@pytest.fixture
+def speaker(pulse_audio_module):  # noqa: F811
+    pulse_audio_module.activate()
+    yield pulse_audio_module
+    pulse_audio_module.deactivate()
+
+
+class _Recorder:
+    """The speaker's monitor through PortAudio, on a daemon thread: blocks with arrival times."""
+
+    def __init__(self, device: str) -> None:
+        self.src = MicAudioSource(REC_BLOCK_MS, device=device)
+        self.got: list[tuple[np.ndarray, float]] = []
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for block, arrival in self.src.blocks():
+                self.got.append((block, arrival))
+                if self._stop.is_set():
+                    break
+        except BaseException as e:  # reported by stop()
+            self.error = e
+
+    def stop(self) -> tuple[np.ndarray, float]:
+        """(samples, monotonic time of sample 0): the median over blocks of what each block's
+        time says (robust to a late callback's outliers; both clocks run in real time)."""
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.src.close()
+        assert not self._thread.is_alive()
+        assert self.error is None, self.error
+        assert self.src.stats()["dropped_blocks"] == 0
+        assert self.src.stats()["adc_timestamps"]
+        x = np.concatenate([b for b, _ in self.got])
+        n = self.got[0][0].shape[0]
+        ends = np.array([a for _, a in self.got])  # time of each block's last sample
+        k = np.arange(ends.shape[0])
+        t_first = ends - ((k + 1) * n - 1) / SAMPLE_RATE_HZ
+        lo, mid, hi = np.percentile(t_first, [10, 50, 90])
+        assert hi - lo < REC_BLOCK_MS / 1000, (lo, mid, hi)  # contiguous, in real time
+        return x, float(mid)
+
+
+def _play(speech: np.ndarray, pb: Playback) -> float:
+    """Push ``speech`` in 20 ms blocks paced in real time; the arrival time of sample 0."""
+    t0 = time.monotonic() + 0.05
+    for i in range(speech.shape[0] // PUSH_BLOCK):
+        due = t0 + (i + 1) * PUSH_BLOCK / SAMPLE_RATE_HZ  # the arrival of the block's last sample
+        wait = due - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        pb.push(speech[i * PUSH_BLOCK : (i + 1) * PUSH_BLOCK], due)
+    return t0 + 1 / SAMPLE_RATE_HZ  # block 0's last sample arrives at t0 + 320/16000
+
+
+def _landed(recorded: np.ndarray, rec_t0: float, speech: np.ndarray) -> tuple[float, float]:
+    """(monotonic time at which speech sample 0 was played, normalised correlation peak)."""
+    from scipy.signal import correlate
+
+    c = correlate(recorded, speech, mode="valid", method="fft")
+    lag = int(np.argmax(np.abs(c)))
+    seg = recorded[lag : lag + speech.shape[0]]
+    peak = float(np.abs(c[lag]) / np.sqrt(np.sum(speech**2) * np.sum(seg**2)))
+    return rec_t0 + lag / SAMPLE_RATE_HZ, peak
+
+
+@pytest.mark.parametrize("rate_hz", [None, 48000], ids=["16k", "48k-resampled"])
+def test_speech_leaves_the_speaker_at_arrival_plus_delay(speaker, rate_hz):
+    speech = load_audio_16k(SPEECH)[: 2 * SAMPLE_RATE_HZ]  # 2 s of real speech
+    delay_s = 0.3
+    rec = _Recorder(speaker.speaker_monitor)
+    pb = Playback(speaker.speaker, delay_s=delay_s, rate_hz=rate_hz)
+    try:
+        pb.open()
+        time.sleep(0.2)  # both streams running
+        sample0_arrival = _play(speech, pb)
+    finally:
+        pb.close()
+        time.sleep(0.1)
+        recorded, rec_t0 = rec.stop()
+    st = pb.stats()
+    played_at, peak = _landed(recorded, rec_t0, speech)
+    error_s = played_at - (sample0_arrival + delay_s)
+    print(f"delay error {error_s * 1e3:+.2f} ms (tolerance {TOLERANCE_S * 1e3:.0f}), peak {peak:.3f}, {st}")
+    assert peak > 0.9, peak  # the speech itself came out (resampled twice: by us or PulseAudio)
+    assert abs(error_s) < TOLERANCE_S, (error_s, st)
+    assert st["device"] == speaker.speaker and st["dac_timestamps"]
+    assert st["resampled"] == (rate_hz is not None)
+    assert st["late_blocks"] == 0 and st["late_s"] == 0.0
+    assert st["played_s"] == pytest.approx(2.0, abs=0.03)
+    assert st["underruns"] <= 2  # a loaded machine may starve the device once
+    lat = st["output_latency_ms"]
+    assert lat["p50"] is not None and 0 < lat["p50"] < delay_s * 1e3
+
+
+def test_blocks_pushed_after_their_time_are_dropped_and_counted(speaker):
+    speech = load_audio_16k(SPEECH)[: SAMPLE_RATE_HZ // 2]
+    # No delay at all: every block arrives when it should already be leaving the DAC, and the
+    # device buffers tens of ms: all of it is late.
+    with Playback(speaker.speaker, delay_s=0.0) as pb:
+        time.sleep(0.1)
+        _play(speech, pb)
+    st = pb.stats()
+    assert st["late_blocks"] > 0
+    assert st["late_s"] + st["played_s"] == pytest.approx(0.5, abs=0.03)
+    assert st["late_s"] > 0.3
+
+
+def test_output_device_selection_errors(speaker):
+    with pytest.raises(InputError, match=r"^playback 'no such speaker': no output device matches"):
+        Playback("no such speaker").open()
+    with pytest.raises(InputError, match=r"^playback 'speechact_': 'speechact_' matches \d+ output devices"):
+        Playback("speechact_").open()
+    with pytest.raises(InputError, match=r"^playback 999: no output device with index 999"):
+        Playback(999).open()
+    with pytest.raises(InputError, match="playback delay must be between 0 and 10 s"):
+        Playback(None, delay_s=-1)
+
+
+def test_push_before_open_is_an_error():
+    with pytest.raises(RuntimeError, match="before open"):
+        Playback(None).push(np.zeros(320, np.float32), time.monotonic())
