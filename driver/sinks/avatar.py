@@ -8,7 +8,10 @@
 - ``--vmc [HOST:PORT]``: VMC protocol over OSC/UDP (``speechact.driver.sinks.vmc``), default
   127.0.0.1:39539, ``--vmc-fps`` messages per second (default 30).
 - ``--viewer PORT``: a live browser viewer on http://127.0.0.1:PORT/ (same WebSocket protocol,
-  page and stream on one port; always localhost).
+  page and stream on one port; always localhost): the body as a skinned 3D mesh (orbit, zoom)
+  and each robot sink's links as its servos are commanded, drawn with three.js vendored in
+  ``driver/viewer/vendor/three`` (no network needed); the mesh comes from ``/body.json`` and
+  ``/body.bin`` (``speechact.driver.sinks.viewer_scene``).
 """
 
 from __future__ import annotations
@@ -72,7 +75,8 @@ def add_arguments(p) -> None:
         "--viewer",
         metavar="PORT",
         type=int,
-        help="serve the live browser viewer on http://127.0.0.1:PORT/ (0: any free port)",
+        help="serve the live 3D browser viewer (body mesh, robot links) on http://127.0.0.1:PORT/ "
+        "(0: any free port)",
     )
     if p.epilog is None:
         p.epilog = EPILOG

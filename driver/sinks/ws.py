@@ -7,9 +7,12 @@ Protocol (schema ``speechact.avatar``, version 1). Connect to ``ws://HOST:PORT/`
   upgrade. ``format=json`` (default) or ``format=binary`` chooses the frame encoding.
 - First message (text): the hello, ``{"type": "hello", "schema": "speechact.avatar",
   "version": 1, "fps": 30, "format": ..., "joint_names": [55], "parents": [55],
-  "rest_joints_m": [165], "expression_dim": 100, "robots": [sink names], "binary": {layout}}``.
-  ``rest_joints_m`` is the flat-hand T-pose (x, y, z per joint, SMPL-X axes: x left, y up,
-  z forward, metres).
+  "rest_joints_m": [165], "expression_dim": 100, "robots": [sink names], "robot_links":
+  {sink: chain}, "binary": {layout}}``. ``rest_joints_m`` is the flat-hand T-pose (x, y, z per
+  joint, SMPL-X axes: x left, y up, z forward, metres). ``robot_links`` describes, for each
+  robot sink with a description, the links to draw and the revolute joint of each (parent link,
+  origin ``xyz`` in the parent's frame, ``axis``, and the servo ``joint`` whose command ``c``
+  turns it by ``gain * (c - offset_rad)``); see ``speechact.driver.sinks.viewer_scene``.
 - Then one message per frame. JSON (text): ``{"type": "frame", "index", "t_s", "poses" [165
   axis-angle rad, BEAT2 layout], "trans" [3 m], "expressions" [100 FLAME], "joints" [165:
   x, y, z m per joint], "speech_prob": 0..1 | null, "robots": {sink: {joint: rad} | null}}``
@@ -33,6 +36,9 @@ Protocol (schema ``speechact.avatar``, version 1). Connect to ``ws://HOST:PORT/`
   reason, and one log line naming the client (never a traceback).
 - A frame with NaN/inf values is not sent (counted as ``frames_not_finite``).
 - The server pings every 20 s; a client that does not answer within 20 s is disconnected.
+- Plain HTTP GETs (with ``static_dir``, the viewer): the folder's files (subfolders included)
+  and the ``generated`` routes, e.g. the viewer's ``/body.json`` and ``/body.bin`` (the skinned
+  body mesh, made on first request in a worker thread, then cached).
 
 Binding an address that is not loopback without a token prints a warning: the stream is then
 readable by anyone who can reach the port.
@@ -67,6 +73,8 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from speechact.driver.sinks.avatar import VIEWER_DIR
+from speechact.driver.sinks.viewer_scene import body_routes, robot_models
 from speechact.model.body import layout
 from speechact.model.body.skeleton import Skeleton, default_skeleton
 from speechact.model.errors import InputError
@@ -313,6 +321,9 @@ class WebSocketSink:
     host, port: where to listen (port 0 picks a free one; see ``.port`` after ``open``).
     token: if set, clients must present it (query ``token=`` or ``Authorization: Bearer``).
     static_dir: serve the files in this folder for plain HTTP GETs (``/`` is index.html).
+    generated: more HTTP routes, ``{path: () -> (body bytes, content type)}``; each is made
+        once, on its first request, off the event loop, and cached. Default: none, except for
+        the viewer's folder (``avatar.VIEWER_DIR``), which comes with the body mesh's routes.
     robot_sinks: sinks with ``last_command_rad() -> dict | None``; their latest commands go into
         each JSON frame's ``robots``.
     skeleton: for joint positions of frames that lack them (default: the bundled body model).
@@ -332,6 +343,7 @@ class WebSocketSink:
         token: str | None = None,
         name: str = "ws",
         static_dir: str | Path | None = None,
+        generated=None,
         robot_sinks=(),
         skeleton: Skeleton | None = None,
         client_queue_frames: int = 30,
@@ -352,10 +364,19 @@ class WebSocketSink:
         self.static_dir = None if static_dir is None else Path(static_dir)
         self._static: dict[str, Path] = {}
         if self.static_dir is not None:
-            self._static = {"/" + p.name: p for p in sorted(self.static_dir.iterdir()) if p.is_file()}
+            self._static = {
+                "/" + p.relative_to(self.static_dir).as_posix(): p
+                for p in sorted(self.static_dir.rglob("*"))
+                if p.is_file()
+                and not any(part.startswith((".", "__")) for part in p.relative_to(self.static_dir).parts)
+            }
             if "/index.html" not in self._static:
                 raise ValueError(f"{self.static_dir}: no index.html to serve")
             self._static["/"] = self._static["/index.html"]
+        if generated is None and self.static_dir is not None and self.static_dir.resolve() == VIEWER_DIR:
+            generated = body_routes()
+        self._generated = dict(generated or {})
+        self._generated_cache: dict[str, asyncio.Future] = {}
         self.robot_sinks = tuple(robot_sinks)
         self.skeleton = skeleton
         self.client_queue_frames = client_queue_frames
@@ -413,6 +434,7 @@ class WebSocketSink:
             "rest_joints_m": np.round(self.skeleton.rest_joints_m.reshape(-1), JSON_DECIMALS).tolist(),
             "expression_dim": layout.EXPRESSION_DIM,
             "robots": [s.name for s in self.robot_sinks],
+            "robot_links": robot_models(self.robot_sinks),
             "binary": binary_layout(),
         }
         self._thread = threading.Thread(target=self._thread_main, name=f"{self.name}-server", daemon=False)
@@ -574,6 +596,8 @@ class WebSocketSink:
         params = parse_qs(query)
         upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
         if not upgrade:
+            if path in self._generated:
+                return self._generated_response(connection, path)  # a coroutine; websockets awaits it
             if self.static_dir is None:
                 return None  # websockets answers 426 Upgrade Required
             return self._static_response(connection, path)
@@ -634,6 +658,28 @@ class WebSocketSink:
         ctype = mimetypes.guess_type(f.name)[0] or "application/octet-stream"
         if ctype.startswith("text/") or ctype == "application/javascript":
             ctype += "; charset=utf-8"
+        self.http_served += 1
+        headers = Headers(
+            [
+                ("Content-Type", ctype),
+                ("Content-Length", str(len(body))),
+                ("Cache-Control", "no-store"),
+                ("Connection", "close"),
+            ]
+        )
+        return Response(200, "OK", headers, body)
+
+    async def _generated_response(self, connection: ServerConnection, path: str) -> Response:
+        fut = self._generated_cache.get(path)
+        if fut is None:  # made once, in a worker thread: the loop keeps serving frames meanwhile
+            fut = asyncio.ensure_future(asyncio.to_thread(self._generated[path]))
+            self._generated_cache[path] = fut
+        try:
+            body, ctype = await asyncio.shield(fut)
+        except Exception as e:
+            self.client_errors += 1
+            self._log(f"cannot make {path}: {type(e).__name__}: {str(e)[:200]}")
+            return connection.respond(500, f"cannot make {path}\n")
         self.http_served += 1
         headers = Headers(
             [

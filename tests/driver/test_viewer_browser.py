@@ -1,12 +1,13 @@
-"""The live viewer in a real headless Chromium (Debian's ``chromium``, driven by Playwright).
+"""The live 3D viewer in a real headless Chromium (Debian's ``chromium``, driven by Playwright).
 
 Never runs ``playwright install``: the browser is the system one at /usr/bin/chromium
-(``scripts/test.sh`` installs it).
+(``scripts/test.sh`` installs it). WebGL runs on SwiftShader (software), so no GPU is needed.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import threading
 import time
@@ -18,15 +19,20 @@ import numpy as np
 import pytest
 
 from speechact.driver.sinks.avatar import VIEWER_DIR
+from speechact.driver.sinks.viewer_scene import robot_links
 from speechact.driver.sinks.ws import WebSocketSink
 from speechact.driver.sources import MotionFileSource
+from speechact.retarget_robot.description import load_robot
 from tests.conftest import TAKE1
 
+REPO = Path(__file__).resolve().parents[2]
+ROBOT_YAML = REPO / "config" / "robots" / "dxl_upper_body.yaml"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
     "--headless",
     "--no-sandbox",
-    "--disable-gpu",
+    "--use-angle=swiftshader",  # WebGL in software
+    "--enable-unsafe-swiftshader",
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
@@ -38,16 +44,24 @@ SHOTS_DIR = os.environ.get("SPEECHACT_VIEWER_SHOTS")  # keep the screenshots her
 
 
 class FakeRobot:
-    """Stands in for a robot sink: only the ``last_command_rad`` the viewer reads."""
+    """Stands in for a robot sink: its description and the ``last_command_rad`` the viewer reads.
+
+    The left arm swings forward and back (about 1 rad at 2 rad/s), the elbow is bent.
+    """
 
     name = "arm"
 
     def __init__(self):
+        self.robot = load_robot(ROBOT_YAML)
         self.t0 = time.monotonic()
 
     def last_command_rad(self):
         t = time.monotonic() - self.t0
-        return {"shoulder_pitch": 0.5 * np.sin(t), "elbow": -0.8}
+        cmd = self.robot.neutral_rad
+        cmd.update(l_shoulder_pitch=1.0 + 0.9 * np.sin(2.0 * t), l_elbow=1.2, neck_pan=0.4 * np.sin(t))
+        cmd["r_shoulder_roll"] = 0.8
+        cmd["elbow"] = -0.8  # a joint the description does not have: listed, not drawn
+        return cmd
 
 
 @pytest.fixture
@@ -74,25 +88,77 @@ def viewer():
     sink.close()
 
 
-def test_page_and_assets_are_served(viewer):
-    for path, kind in (("", "text/html"), ("viewer.js", "javascript"), ("viewer.css", "text/css")):
-        with urllib.request.urlopen(viewer.http_url + path, timeout=5) as r:
-            assert r.status == 200 and kind in r.headers["Content-Type"]
-            assert len(r.read()) > 100
-    with pytest.raises(urllib.error.HTTPError) as e:
-        urllib.request.urlopen(viewer.http_url + "../pyproject.toml", timeout=5)
-    assert e.value.code == 404
+def _get(url: str):
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return r.status, r.headers["Content-Type"], r.read()
 
 
-def dark_pixels(png: bytes) -> np.ndarray:
+def test_page_assets_and_body_mesh_are_served(viewer):
+    for path, kind in (
+        ("", "text/html"),
+        ("viewer.js", "javascript"),
+        ("viewer.css", "text/css"),
+        ("vendor/three/three.module.js", "javascript"),
+        ("vendor/three/three.core.js", "javascript"),
+        ("vendor/three/OrbitControls.js", "javascript"),
+        ("vendor/three/LICENSE", ""),
+    ):
+        status, ctype, body = _get(viewer.http_url + path)
+        assert status == 200 and kind in ctype, (path, ctype)
+        assert len(body) > 100
+    for bad in ("../pyproject.toml", "vendor/../../../pyproject.toml", "nothing.js"):
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(viewer.http_url + bad, timeout=5)
+        assert e.value.code == 404
+    status, ctype, meta_raw = _get(viewer.http_url + "body.json")
+    meta = json.loads(meta_raw)
+    status, ctype, data = _get(viewer.http_url + "body.bin")
+    assert ctype == "application/octet-stream" and len(data) == meta["bytes"]
+    fields = {f["name"]: f for f in meta["fields"]}
+
+    def arr(name, dtype):
+        f = fields[name]
+        return np.frombuffer(data, dtype, count=f["count"], offset=f["offset"]).reshape(-1, f["item_size"])
+
+    pos = arr("position", "<f4")
+    assert pos.shape == (meta["vertices"], 3) and meta["vertices"] > 10_000  # a mesh, not sticks
+    idx = arr("index", "<u2" if fields["index"]["dtype"] == "u2" else "<u4")
+    assert idx.size == 3 * meta["triangles"] and idx.max() < meta["vertices"]
+    ji, w = arr("skinIndex", "u1"), arr("skinWeight", "<f4")
+    assert ji.max() < 55 and np.allclose(w.sum(1), 1.0, atol=1e-5)
+    # The bind skeleton is the stream's rest skeleton, and the chin follows the jaw (22).
+    bind = np.asarray(meta["bind_joints_m"]).reshape(55, 3)
+    hello = np.asarray(viewer._hello_base["rest_joints_m"]).reshape(55, 3)
+    assert np.abs(bind - hello).max() < 1e-5
+    on_jaw = ((ji == 22) & (w > 0.5)).any(1)
+    assert on_jaw.sum() > 50
+    assert (pos[on_jaw, 1] < bind[15, 1]).all()  # all below the head joint (the chin)
+    # The hello carries the robot's links.
+    links = viewer._hello_base["robot_links"]["arm"]
+    assert links == robot_links(load_robot(ROBOT_YAML))
+    driven = {link["joint"] for link in links["links"] if "joint" in link}
+    assert {"neck_pan", "mouth", "l_shoulder_pitch", "l_elbow", "r_wrist"} <= driven
+
+
+def _masks(png: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """(wooden body pixels, steel-blue robot pixels) of a screenshot."""
     from PIL import Image
 
-    img = np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=np.int16)
-    return img < 200  # the canvas is white; bones are drawn dark blue/red/grey
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    wood = (r - b > 50) & (r > g)  # the background (#dde3ea) and the grid are grey-blue
+    steel = (b - r > 40) & (b > 90)
+    return wood, steel
+
+
+def _in(mask: np.ndarray, rect: dict) -> np.ndarray:
+    y0, y1 = max(int(rect["y0"]), 0), min(int(np.ceil(rect["y1"])), mask.shape[0])
+    x0, x1 = max(int(rect["x0"]), 0), min(int(np.ceil(rect["x1"])), mask.shape[1])
+    return mask[y0:y1, x0:x1]
 
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium")
-def test_skeleton_moves_in_headless_chromium(viewer):
+def test_body_mesh_and_robot_in_headless_chromium(viewer):
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
@@ -101,14 +167,27 @@ def test_skeleton_moves_in_headless_chromium(viewer):
             page = browser.new_page(viewport={"width": 1200, "height": 900})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(viewer.http_url + "?token=" + TOKEN, timeout=TIMEOUT_MS)
-            page.wait_for_function("window.speechact && window.speechact.frames > 5", timeout=TIMEOUT_MS)
-            canvas = page.locator("#skeleton")
-            first = canvas.screenshot(timeout=TIMEOUT_MS)
-            n1 = page.evaluate("window.speechact.frames")
-            # 20 frames later (2/3 s of the take) the gesture has moved the arms.
-            page.wait_for_function(f"window.speechact.frames > {n1 + 20}", timeout=TIMEOUT_MS)
-            second = canvas.screenshot(timeout=TIMEOUT_MS)
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            # Hold the view after its first drawn frame: the first screenshot is that frame.
+            page.add_init_script("window.speechactHold = 1")
+            page.goto(viewer.http_url + "?aa=0&token=" + TOKEN, timeout=TIMEOUT_MS)
+            page.wait_for_function("window.speechact && window.speechact.rendered >= 1", timeout=TIMEOUT_MS)
+            # two more animation frames: the drawn frame has reached the screen
+            page.evaluate("new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+            view = page.locator("#view")
+            first = view.screenshot(timeout=TIMEOUT_MS)
+            rects = page.evaluate("({body: speechact.bodyRect(), robot: speechact.robotRect('arm')})")
+            n1 = page.evaluate("speechact.frames")
+            page.evaluate("speechact.hold = null")
+            # 20 frames later (2/3 s of the take) the gesture has moved the body, the robot its arm.
+            page.wait_for_function(
+                f"speechact.frames > {n1 + 20} && speechact.rendered > 3", timeout=TIMEOUT_MS
+            )
+            second = view.screenshot(timeout=TIMEOUT_MS)
+            info = page.evaluate(
+                "({jaw: [speechact.jawMin, speechact.jawMax], fps: speechact.fps, drawn: speechact.renderFps,"
+                " mesh: speechact.meshReady, error: speechact.error})"
+            )
             robot_text = page.locator("#robot-arm").inner_text(timeout=TIMEOUT_MS)
             status = page.locator("#status").inner_text(timeout=TIMEOUT_MS)
             if SHOTS_DIR:
@@ -117,16 +196,31 @@ def test_skeleton_moves_in_headless_chromium(viewer):
                 page.screenshot(path=str(Path(SHOTS_DIR, "viewer-page.png")))
         finally:
             browser.close()
-    assert errors == []
+    print("viewer:", json.dumps({**info, **rects}))
+    assert errors == [] and info["error"] is None and info["mesh"]
     assert viewer.stats()["rejected_token"] == 0
     assert status == "live"
-    a, b = dark_pixels(first), dark_pixels(second)
-    assert a.shape == b.shape and a.shape[1] >= 880  # the 880 x 520 canvas (and its border)
-    half = a.shape[1] // 2
-    # A skeleton is drawn in both panels (front, side)...
-    for img in (a, b):
-        assert img[:, :half].sum() > 300 and img[:, half:].sum() > 300
-    # ...and it moved between the shots.
-    changed = np.logical_xor(a, b).sum()
-    assert changed > 200, f"only {changed} pixels changed"
-    assert "shoulder_pitch" in robot_text and "elbow" in robot_text and "-45.8" in robot_text
+    wood1, steel1 = _masks(first)
+    wood2, steel2 = _masks(second)
+    h, w = wood1.shape
+    body, robot = rects["body"], rects["robot"]
+    # Framed from the first frame: the body's box lies inside the view and fills a good part of it.
+    assert body["x0"] >= 0 and body["y0"] >= 0 and body["x1"] <= w + 1 and body["y1"] <= h + 1, body
+    assert body["y1"] - body["y0"] > 0.4 * h, body
+    # The mesh is drawn there in the first frame: a solid body, not a few lines.
+    for wood in (wood1, wood2):
+        inside = _in(wood, body)
+        assert inside.mean() > 0.08, f"{inside.mean():.3f} of the body's box is body-coloured"
+        assert inside.sum() > 0.6 * wood.sum()  # and the body is where the page says it is
+    # The robot stands beside the body, drawn.
+    assert robot is not None and robot["x0"] > body["x0"], robot
+    for steel in (steel1, steel2):
+        assert _in(steel, robot).sum() > 2000, "the robot is not drawn"
+    # Both moved between the shots.
+    moved_body = np.logical_xor(wood1, wood2).sum()
+    moved_robot = np.logical_xor(steel1, steel2).sum()
+    assert moved_body > 500, f"only {moved_body} body pixels changed"
+    assert moved_robot > 200, f"only {moved_robot} robot pixels changed"
+    # The jaw bone followed the stream's jaw pose (the take opens it 0.001-0.056 rad).
+    assert info["jaw"][1] - info["jaw"][0] > 0.01, info["jaw"]
+    assert "l_shoulder_pitch" in robot_text and "elbow" in robot_text and "-45.8" in robot_text
