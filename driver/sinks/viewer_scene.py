@@ -23,6 +23,7 @@ Undriven joints (``source: null``) are listed but move nothing.
 from __future__ import annotations
 
 import json
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -48,9 +49,20 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
-@lru_cache(maxsize=1)
+_MESH_LOCK = threading.Lock()
+
+
 def body_mesh() -> tuple[bytes, bytes]:
-    """(``/body.json`` bytes, ``/body.bin`` bytes) of the mannequin rebound to SMPL-X joints."""
+    """(``/body.json`` bytes, ``/body.bin`` bytes) of the mannequin rebound to SMPL-X joints.
+
+    Made once per process (about a second), by whichever thread asks first; the others wait.
+    """
+    with _MESH_LOCK:
+        return _body_mesh()
+
+
+@lru_cache(maxsize=1)
+def _body_mesh() -> tuple[bytes, bytes]:
     from importlib.metadata import version
 
     from mannequin import Mannequin
@@ -322,6 +334,8 @@ def robot_links(robot) -> dict:
     for chain, joints in groups.items():
         if chain[0] in ("Neck", "Head"):
             last = rotation_chain(torso, neck_top, joints, "neck:")
+            neck = dims["head_to_neck"] - HEAD_SIZE_M[1] / 2 + 0.03
+            add("neck", last, (0, 0, 0), shape=limb(neck) | {"center": [0, neck / 2, 0], "radius": 0.03})
             head_link = add(
                 "head", last, (0, 0, 0), shape=box(HEAD_SIZE_M, (0, dims["head_to_neck"] + 0.02, 0.01))
             )

@@ -39,6 +39,8 @@ const state = {
   meshReady: false,
   fps: 0, // frames received per second
   renderFps: 0, // frames drawn per second
+  drawMs: null, // time the page spends in three.js's render call per draw (ms, smoothed)
+  applyMs: null, // time to pose the body and robots per frame (ms, smoothed), without drawing
   jawRad: 0,
   jawMin: Infinity,
   jawMax: -Infinity,
@@ -159,10 +161,12 @@ async function loadBody() {
   // A face on the wooden head: eyes on the eye joints (gaze turns them), a mouth that opens
   // with the jaw (and with the stream's mouth openness, when frames carry it).
   const dark = new THREE.MeshStandardMaterial({ color: 0x2a1a10, roughness: 0.5 });
+  const eyes = {};
   for (const name of ["L_Eye", "R_Eye"]) {
     const eye = new THREE.Mesh(new THREE.SphereGeometry(0.011, 16, 12), dark);
     eye.position.set(0, -0.004, 0.022);
     bones[meta.joint_names.indexOf(name)].add(eye);
+    eyes[name[0]] = eye;
   }
   const jaw = meta.joint_names.indexOf("Jaw");
   const mouth = new THREE.Mesh(new THREE.SphereGeometry(1, 20, 12), dark);
@@ -185,6 +189,7 @@ async function loadBody() {
     jaw,
     mouth,
     mouthBase,
+    eyes,
   };
   state.meshReady = true;
   overlayEl.hidden = true;
@@ -217,10 +222,20 @@ function poseBody(f) {
   state.jawRad = jaw;
   state.jawMin = Math.min(state.jawMin, jaw);
   state.jawMax = Math.max(state.jawMax, jaw);
+  // The mouth: its opening is the jaw's (angle x lever), or the face stage's mouth openness
+  // (frames' "mouth_open", 0..1 of the speaker's range, up to 3 cm) when larger; the visemes
+  // widen it (I, E) or round it (O, U). Blinks (frames' "blink", 1 = closed) close the eyes.
   let open = Math.max(jaw, 0) * MOUTH_LEVER_M;
   if (typeof f.mouth_open === "number") open = Math.max(open, 0.03 * Math.min(Math.max(f.mouth_open, 0), 1));
-  body.mouth.scale.y = 0.0025 + open / 2;
+  let wide = 1;
+  const v = f.visemes;
+  if (v) wide = 1 + 0.3 * ((v.I || 0) + (v.E || 0)) - 0.35 * ((v.O || 0) + (v.U || 0));
+  body.mouth.scale.set(0.022 * Math.max(wide, 0.5), 0.0025 + open / 2, 0.008);
   body.mouth.position.y = body.mouthBase.y - open / 2;
+  for (const side of ["L", "R"]) {
+    const closed = f.blink && typeof f.blink[side] === "number" ? Math.min(Math.max(f.blink[side], 0), 1) : 0;
+    body.eyes[side].scale.y = Math.max(1 - closed, 0.08);
+  }
   body.mesh.updateMatrixWorld(true);
 }
 
@@ -380,12 +395,18 @@ function tick() {
   const holding = state.hold !== null && state.rendered >= state.hold;
   let fresh = false;
   if (body && latest && !holding) {
+    const t0 = performance.now();
     applyFrame(latest);
+    const ms = performance.now() - t0;
+    state.applyMs = state.applyMs === null ? ms : 0.9 * state.applyMs + 0.1 * ms;
     latest = null;
     fresh = dirty = true;
   }
   if (!dirty || !body || !framed) return;
+  const t1 = performance.now();
   renderer.render(scene, camera);
+  const ms = performance.now() - t1;
+  state.drawMs = state.drawMs === null ? ms : 0.9 * state.drawMs + 0.1 * ms;
   dirty = false;
   if (!fresh) return;
   state.rendered += 1; // stream frames drawn

@@ -186,6 +186,7 @@ def test_body_mesh_and_robot_in_headless_chromium(viewer):
             second = view.screenshot(timeout=TIMEOUT_MS)
             info = page.evaluate(
                 "({jaw: [speechact.jawMin, speechact.jawMax], fps: speechact.fps, drawn: speechact.renderFps,"
+                " apply_ms: speechact.applyMs, draw_ms: speechact.drawMs,"
                 " mesh: speechact.meshReady, error: speechact.error})"
             )
             robot_text = page.locator("#robot-arm").inner_text(timeout=TIMEOUT_MS)
