@@ -15,14 +15,19 @@ Protocol (schema ``speechact.avatar``, version 1). Connect to ``ws://HOST:PORT/`
   turns it by ``gain * (c - offset_rad)``); see ``speechact.driver.sinks.viewer_scene``.
 - Then one message per frame. JSON (text): ``{"type": "frame", "index", "t_s", "poses" [165
   axis-angle rad, BEAT2 layout], "trans" [3 m], "expressions" [100 FLAME], "joints" [165:
-  x, y, z m per joint], "speech_prob": 0..1 | null, "robots": {sink: {joint: rad} | null}}``
-  with values rounded to 6 decimals (``robots`` only when a robot sink is attached;
-  ``speech_prob``: the voice-activity detector's speaking probability for the frame's audio,
-  null when no detector ran, e.g. replayed motion). Binary: ``BINARY_HEADER`` =
+  x, y, z m per joint], "speech_prob": 0..1 | null, "visemes": {"A", "I", "U", "E", "O": 0..1}
+  | null, "blink": {"L", "R": 0..1} | null, "mouth_open": 0..1 | null, "robots": {sink: {joint:
+  rad} | null}}`` with values rounded to 6 decimals (``robots`` only when a robot sink is
+  attached; ``speech_prob``: the voice-activity detector's speaking probability for the frame's
+  audio, null when no detector ran, e.g. replayed motion; ``visemes``: VRM's vowel mouth
+  presets, ``blink``: eyelid closure, 1 = closed, ``mouth_open``: mouth openness normalised to
+  the speaker, all from the face stage ``speechact.model.face_live``, null without one; the
+  gaze is in ``poses``, the L_Eye and R_Eye joints). Binary: ``BINARY_HEADER`` =
   ``<4sId`` (magic ``b"SAF1"``, uint32 frame index, float64 ``t_s``; 16 bytes), then float32
   little-endian ``poses[165] trans[3] expressions[100] joints[165]`` (1748 bytes in all); the
   hello's ``binary`` entry lists each field's byte offset and count. Binary frames carry no
-  robot commands and no ``speech_prob`` (the layout stays fixed; ask for JSON for those).
+  robot commands, no ``speech_prob`` and no visemes, blink or mouth_open (the layout stays
+  fixed; ask for JSON for those).
 - Origin: browsers send the page's origin with the upgrade request, and any page the user has
   open may try to connect. Accepted by default: no ``Origin`` (non-browser clients) and the
   loopback origins ``http(s)://localhost|127.0.0.1|[::1]`` with any port (which includes the
@@ -78,7 +83,7 @@ from speechact.driver.sinks.viewer_scene import body_routes, robot_models
 from speechact.model.body import layout
 from speechact.model.body.skeleton import Skeleton, default_skeleton
 from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
+from speechact.model.frame import VISEME_NAMES, MotionFrame
 
 SCHEMA = "speechact.avatar"
 SCHEMA_VERSION = 1
@@ -221,6 +226,13 @@ class _OneLineLog(logging.LoggerAdapter):
         return msg, kwargs
 
 
+def _named(names: Sequence[str], values) -> dict | None:
+    """``{name: value}`` rounded to ``JSON_DECIMALS``, or None."""
+    if values is None:
+        return None
+    return {n: round(float(v), JSON_DECIMALS) for n, v in zip(names, values)}
+
+
 def encode_json_frame(frame: MotionFrame, joints: np.ndarray, robots: dict | None) -> str:
     """One frame as the JSON text message (values rounded to ``JSON_DECIMALS``)."""
     msg = {
@@ -232,6 +244,9 @@ def encode_json_frame(frame: MotionFrame, joints: np.ndarray, robots: dict | Non
         "expressions": np.round(np.asarray(frame.expressions, np.float64), JSON_DECIMALS).tolist(),
         "joints": np.round(np.asarray(joints, np.float64).reshape(-1), JSON_DECIMALS).tolist(),
         "speech_prob": None if frame.speech_prob is None else round(float(frame.speech_prob), JSON_DECIMALS),
+        "visemes": _named(VISEME_NAMES, frame.visemes),
+        "blink": _named(("L", "R"), frame.blink),
+        "mouth_open": None if frame.mouth_open is None else round(float(frame.mouth_open), JSON_DECIMALS),
     }
     if robots is not None:
         msg["robots"] = {
