@@ -39,6 +39,7 @@ const state = {
   meshReady: false,
   fps: 0, // frames received per second
   renderFps: 0, // frames drawn per second
+  glRenderer: null, // the WebGL implementation drawing the page (a GPU, or SwiftShader)
   drawMs: null, // time the page spends in three.js's render call per draw (ms, smoothed)
   applyMs: null, // time to pose the body and robots per frame (ms, smoothed), without drawing
   jawRad: 0,
@@ -51,7 +52,10 @@ const state = {
   hold: window.speechactHold === undefined ? null : window.speechactHold,
   bodyRect: () => projectBox(bodyBox()),
   robotRect: (name) => (robots[name] ? projectBox(new THREE.Box3().setFromObject(robots[name].group)) : null),
-  reframe: () => frameAll(),
+  reframe: () => {
+    userMoved = false;
+    frameAll();
+  },
 };
 window.speechact = state;
 
@@ -61,13 +65,21 @@ const infoEl = document.getElementById("info");
 const overlayEl = document.getElementById("overlay");
 const robotsEl = document.getElementById("robots");
 const robotTables = document.getElementById("robot-tables");
-document.getElementById("reframe").addEventListener("click", () => frameAll());
+document.getElementById("reframe").addEventListener("click", () => {
+  userMoved = false;
+  frameAll();
+});
 
 // -- scene -------------------------------------------------------------------------------------
 
 // ?aa=0 turns antialiasing off (software WebGL, e.g. SwiftShader, draws several times faster).
 const renderer = new THREE.WebGLRenderer({ canvas, antialias: params.get("aa") !== "0", preserveDrawingBuffer: true });
 renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+{
+  const gl = renderer.getContext();
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  state.glRenderer = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+}
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0xdde3ea);
 const camera = new THREE.PerspectiveCamera(35, 1, 0.05, 50);

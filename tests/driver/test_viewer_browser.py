@@ -225,3 +225,67 @@ def test_body_mesh_and_robot_in_headless_chromium(viewer):
     # The jaw bone followed the stream's jaw pose (the take opens it 0.001-0.056 rad).
     assert info["jaw"][1] - info["jaw"][0] > 0.01, info["jaw"]
     assert "l_shoulder_pitch" in robot_text and "elbow" in robot_text and "-45.8" in robot_text
+
+
+def _axis_angle(axis, angle) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(axis, float) * angle).as_matrix()
+
+
+def _chain_rotations(chain: dict, commands: dict) -> dict[str, np.ndarray]:
+    """World rotation of every link, as the page poses them (URDF-like: origin, then the joint)."""
+    rot: list[np.ndarray] = []
+    for link in chain["links"]:
+        r = np.eye(3) if link["parent"] < 0 else rot[link["parent"]]
+        if "joint" in link:
+            cmd = commands.get(link["joint"], link["neutral_rad"])
+            r = r @ _axis_angle(link["axis"], link["gain"] * (cmd - link["offset_rad"]))
+        rot.append(r)
+    return {link["name"]: r for link, r in zip(chain["links"], rot)}
+
+
+@pytest.mark.parametrize("name", ["dxl_upper_body", "can_mit_arms", "so101_follower"])
+def test_robot_links_follow_the_retargeting_conventions(name):
+    """The drawn arm points where retarget_robot's arm model says the commanded angles point."""
+    from speechact.retarget_robot.retarget import arm_rotation
+
+    robot = load_robot(REPO / "config" / "robots" / f"{name}.yaml")
+    chain = robot_links(robot)
+    names = [link["name"] for link in chain["links"]]
+    assert len(set(names)) == len(names)
+    assert all(link["parent"] < i for i, link in enumerate(chain["links"]))
+    driven = {j.name for j in robot.joints if j.source is not None}
+    assert {link["joint"] for link in chain["links"] if "joint" in link} == driven
+    assert set(chain["undriven"]) == {j.name for j in robot.joints} - driven
+    rng = np.random.default_rng(0)
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    for _ in range(20):
+        angles = {"shoulder_pitch": 0.0, "shoulder_roll": 0.0, "shoulder_yaw": 0.0, "elbow": 0.0}
+        commands = {}
+        for j in robot.joints:
+            q = getattr(j.source, "quantity", None)
+            if q is not None:
+                angles[q] = a = float(rng.uniform(-1.2, 1.2))
+                commands[j.name] = j.from_source(a)
+        for side in ("left", "right"):
+            if f"{side}_upper_arm" not in names:
+                continue
+            # (one set of arm angles drives both arms here; each arm uses its own joints' values)
+            src = {
+                j.source.quantity: (commands[j.name] - j.offset_rad) / (j.sign * j.scale)
+                for j in robot.joints
+                if getattr(j.source, "arm", None) == side
+            }
+            want_u, want_f = arm_rotation(
+                src.get("shoulder_pitch", 0.0),
+                src.get("shoulder_roll", 0.0),
+                src.get("shoulder_yaw", 0.0),
+                src.get("elbow", 0.0),
+            )
+            if side == "right":
+                want_u, want_f = mirror @ want_u @ mirror, mirror @ want_f @ mirror
+            got = _chain_rotations(chain, commands)
+            down = np.array([0.0, -1.0, 0.0])
+            np.testing.assert_allclose(got[f"{side}_upper_arm"] @ down, want_u @ down, atol=1e-9)
+            np.testing.assert_allclose(got[f"{side}_forearm"] @ down, want_f @ down, atol=1e-9)
