@@ -75,23 +75,22 @@ def build_source(args):
     return engine_source_from_args(args)
 
 
-def run(args) -> int:
-    from speechact.driver.sinks.recorder import NpzRecorder
-    from speechact.driver.stream import exit_status, run_stream
-
+def check_pacing(args) -> None:
+    """Option checks shared by stream and say."""
     if args.duration is not None and args.duration <= 0:
         raise InputError(f"--duration must be > 0 seconds, got {args.duration}")
-    if args.threads < 1:
-        raise InputError(f"--threads must be >= 1, got {args.threads}")
     if args.fast and getattr(args, "robot", None):
         raise InputError(
             "--fast with --robot: the file would play faster than real time and the robot would chase "
             "it at many times human speed (the safety filter clamps most of it); drop --fast to drive "
             "a robot, or --robot to convert a file quickly"
         )
-    if args.motion and (args.play or args.play_device):
-        raise InputError("--play plays the input audio: it needs --audio, not --motion")
-    source = build_source(args)
+
+
+def build_sinks(args) -> tuple[list, list]:
+    """The recorder (first, when --record), robot and avatar sinks; returns (sinks, avatars)."""
+    from speechact.driver.sinks.recorder import NpzRecorder
+
     sinks = []
     if args.record and str(args.record).lower().endswith(".bvh"):
         from speechact.driver.sinks.bvh import BvhRecorder
@@ -102,24 +101,28 @@ def run(args) -> int:
     robot_sinks = robot.from_args(args)
     sinks += robot_sinks
     avatars = avatar.from_args(args, robot_sinks=robot_sinks)
-    sinks += avatars
-    session = None
-    if not args.motion:  # a replayed recording has no audio to keep in sync with
-        try:
-            session = sync.session_from_args(
-                args,
-                source.engine,
-                block_ms=args.block_ms,
-                paced=not args.fast,
-                released=avatars,
-                play_auto=False,
-            )
-        except BaseException:
-            source.close()
-            raise
-        if session is not None:
-            source.audio = session.tap(source.audio)  # arrival times (and --play) from every block
-    stats = run_stream(
+    return sinks + avatars, avatars
+
+
+def stream_engine(args, source, sinks: list, avatars: list, *, block_ms: float, play_auto: bool) -> int:
+    """Run an ``EngineSource`` into the sinks, at a constant latency when paced; print the end."""
+
+    try:
+        session = sync.session_from_args(
+            args, source.engine, block_ms=block_ms, paced=not args.fast, released=avatars, play_auto=play_auto
+        )
+    except BaseException:
+        source.close()
+        raise
+    if session is not None:
+        source.audio = session.tap(source.audio)  # arrival times (and --play) from every block
+    return finish(args, sinks, _run(args, source, sinks, session))
+
+
+def _run(args, source, sinks, session) -> dict:
+    from speechact.driver.stream import run_stream
+
+    return run_stream(
         source,
         sinks,
         duration_s=args.duration,
@@ -127,10 +130,16 @@ def run(args) -> int:
         stats_json=args.stats_json,
         sync=session,
     )
+
+
+def finish(args, sinks: list, stats: dict) -> int:
+    """The end of a stream: frames, the recording, the exit status."""
+    import sys
+
+    from speechact.driver.stream import exit_status
+
     print(f"streamed {stats['frames']} frames ({stats['reason']})")
     if args.record:
-        import sys
-
         recorder = sinks[0]  # the recorder is the first sink; an incomplete one has said where
         if recorder.written is None and recorder.incomplete is None:
             print(f"nothing recorded: no frame arrived; {args.record} not written", file=sys.stderr)
@@ -138,3 +147,16 @@ def run(args) -> int:
         if recorder.written is not None and not recorder.partial:
             print(f"recording: {recorder.written}")
     return exit_status(stats)
+
+
+def run(args) -> int:
+    check_pacing(args)
+    if args.threads < 1:
+        raise InputError(f"--threads must be >= 1, got {args.threads}")
+    if args.motion and (args.play or args.play_device):
+        raise InputError("--play plays the input audio: it needs --audio, not --motion")
+    source = build_source(args)
+    sinks, avatars = build_sinks(args)
+    if args.motion:  # a replayed recording has no audio to keep in sync with
+        return finish(args, sinks, _run(args, source, sinks, None))
+    return stream_engine(args, source, sinks, avatars, block_ms=args.block_ms, play_auto=False)
