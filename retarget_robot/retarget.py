@@ -11,6 +11,11 @@ are at rest; a chain of local rotations composes parent first: ``R = R_parent @ 
    ``order`` (e.g. YXZ = pan, then tilt, then roll) and take the component about ``axis``.
    With YXZ on [Neck, Head]: Y > 0 turns the face to the body's left, X > 0 nods down, Z > 0
    brings the right ear toward the right shoulder. Jaw X > 0 opens the mouth.
+   Mouth: a joint whose source is the jaw's opening (``rotation: [Jaw]``, ``axis: X``) follows
+   the frame's mouth openness instead when the frame has one (``mouth_open`` in [0, 1] from the
+   face stage, ``speechact.model.face_live``: normalised to the speaker, closed in silence; the
+   model's jaw barely moves): source = ``mouth_open * MOUTH_OPEN_FULL_JAW_RAD``, a jaw angle, so
+   a description's jaw scale keeps its meaning.
 
 2. Direction mapping (``DirectionSource``) for arms, from the upper-arm and forearm directions
    in the torso frame = the global orientation of Spine3 (pelvis, spine 1-3 local rotations
@@ -71,6 +76,8 @@ PITCH_SINGULAR_BAND = np.sin(np.deg2rad(12.0))
 YAW_SINGULAR_BAND = np.sin(np.deg2rad(12.0))
 MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 _ZERO3, _EYE3 = np.zeros(3), np.eye(3)
+# The jaw angle a fully open mouth (mouth_open = 1) stands for: a wide speaking opening.
+MOUTH_OPEN_FULL_JAW_RAD = 0.3
 
 
 def _smoothstep(x: float) -> float:
@@ -230,6 +237,11 @@ class Retargeter:
         self._scale = np.array([j.scale for j in robot.joints])
         self._offset = np.array([j.offset_rad for j in robot.joints])
         self._neutral = np.array([j.neutral_rad for j in robot.joints])
+        self._mouth = [  # jaw-opening joints: they follow the frame's mouth openness when it has one
+            i
+            for i, j in enumerate(robot.joints)
+            if isinstance(j.source, RotationSource) and j.source.joints == ("Jaw",) and j.source.axis == "X"
+        ]
 
     @property
     def needs_joint_positions(self) -> bool:
@@ -248,11 +260,15 @@ class Retargeter:
         """Forget the previous frame (start of a new stream)."""
         self._arm_state = {arm: ArmState() for arm in ARM_JOINTS}
 
-    def source_angles(self, poses: np.ndarray, joints: np.ndarray | None = None) -> np.ndarray:
+    def source_angles(
+        self, poses: np.ndarray, joints: np.ndarray | None = None, mouth_open: float | None = None
+    ) -> np.ndarray:
         """The SMPL-X source angle of every robot joint (rad), before sign/scale/offset.
 
         ``joints`` (joint positions) is accepted for callers that still pass it and not used:
-        arm directions come from the rotations (rest-relative)."""
+        arm directions come from the rotations (rest-relative). ``mouth_open``: the frame's
+        mouth openness (``MotionFrame.mouth_open``); when given, the jaw-opening joints follow
+        it (module docstring)."""
         poses = np.asarray(poses, dtype=np.float64).reshape(layout.NUM_JOINTS, 3)
         out = np.full(len(self.joint_names), np.nan)
         local = np.zeros((layout.NUM_JOINTS, 3, 3))
@@ -282,11 +298,15 @@ class Retargeter:
                     angles = {q: np.nan for _, q in targets}
                 for i, q in targets:
                     out[i] = angles[q]
+        if mouth_open is not None and self._mouth:
+            out[self._mouth] = float(mouth_open) * MOUTH_OPEN_FULL_JAW_RAD
         return out
 
-    def __call__(self, poses: np.ndarray, joints: np.ndarray | None = None) -> np.ndarray:
+    def __call__(
+        self, poses: np.ndarray, joints: np.ndarray | None = None, mouth_open: float | None = None
+    ) -> np.ndarray:
         """Joint angles (servo rad), YAML order: ``sign * scale * source + offset``; neutral if undriven."""
-        src = self.source_angles(poses, joints)
+        src = self.source_angles(poses, joints, mouth_open)
         q = self._sign * self._scale * src + self._offset
         q[self._fixed] = self._neutral[self._fixed]
         return q

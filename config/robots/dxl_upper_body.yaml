@@ -1,5 +1,5 @@
 # A 14-servo Dynamixel upper body on one U2D2 (Protocol 2.0, 1 Mbps):
-# neck pan/tilt/roll, a mouth driven by the jaw, and two 5-DOF arms.
+# neck pan/tilt/roll, a mouth that follows the speech (mouth openness), and two 5-DOF arms.
 #
 # Angles are the servos' radians, 0 = centre tick 2048. Each joint's angle is
 #   sign * scale * source + offset_rad
@@ -42,6 +42,12 @@ joints:
      source: {rotation: [Neck, Head], order: YXZ, axis: X}}
   - {name: neck_roll, id: 3, min_rad: -0.5, max_rad: 0.5,
      source: {rotation: [Neck, Head], order: YXZ, axis: Z}}
+  # mouth: follows the frame's mouth openness m in [0, 1] (speechact.model.face_live: speech
+  # loudness against the speaker's running level, shaped by the vowel, gated by voice activity;
+  # normalised per speaker so that speech uses most of the range, silence gives 0) as the jaw
+  # angle m * 0.3 rad (retarget.MOUTH_OPEN_FULL_JAW_RAD), so servo = 2.0 * 0.3 * m = 0..0.6 rad:
+  # closed at 0 in silence, speech p95 >= 70 % of the range (measured on the BEAT2 and LibriVox
+  # test speech). Frames without a face stage (replayed motion) drive it from the SMPL-X jaw.
   - {name: mouth, id: 4, model: XL330-M288, min_rad: 0.0, max_rad: 0.6, scale: 2.0,
      max_velocity_rad_s: 6.0, max_acceleration_rad_s2: 80.0,
      source: {rotation: [Jaw], order: XYZ, axis: X}}

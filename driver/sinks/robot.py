@@ -267,7 +267,7 @@ def frame_targets(retargeter: Retargeter, frame: MotionFrame, skeleton: Skeleton
             with np.errstate(all="ignore"):
                 joints = skeleton.forward(frame.poses, frame.trans)[0]
         with np.errstate(all="ignore"):
-            return retargeter(frame.poses, joints)
+            return retargeter(frame.poses, joints, mouth_open=frame.mouth_open)
     except Exception:
         return np.full(len(retargeter.joint_names), np.nan)
 
