@@ -38,7 +38,7 @@ SCHEMA_VERSION = 1
 # depth follow the jaw, blended over BLEND_M (m, rest pose).
 JAW_REGION = {"below_m": -0.02, "front_m": -0.035, "blend_m": 0.02}
 # Where the mouth sits on the face, relative to the jaw joint (m, rest pose), for the page.
-MOUTH_OFFSET_M = (0.0, -0.028, 0.064)
+MOUTH_OFFSET_M = (0.0, -0.012, 0.068)
 # The wooden palette: body and joint balls (sRGB).
 BODY_RGB = (181, 113, 54)
 JOINT_RGB = (120, 70, 32)

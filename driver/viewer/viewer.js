@@ -84,6 +84,7 @@ const scene = new THREE.Scene();
 scene.background = new THREE.Color(0xdde3ea);
 const camera = new THREE.PerspectiveCamera(35, 1, 0.05, 50);
 const controls = new OrbitControls(camera, canvas);
+state.three = { THREE, scene, camera, controls }; // for the console
 controls.enableDamping = false;
 controls.addEventListener("change", () => (dirty = true));
 let userMoved = false; // once the user orbits or zooms, framing is theirs
