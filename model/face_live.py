@@ -40,9 +40,10 @@ time, so offline = streaming holds bit for bit):
   ``EYE_PITCH_UP_MAX_RAD``, ``EYE_PITCH_DOWN_MAX_RAD``.
   Saccade times and targets are seeded by (seed, frame index) like the blinks.
 
-Cost: about 0.1-0.2 ms of CPU per frame (LPC and the roots of a degree-16 polynomial), under
-1 % of one core at 30 fps. Latency added: none (everything a frame uses is complete at the
-frame's end, before its MFCC frame).
+Cost (``benchmarks/face_live_bench.py``): about 0.4 ms of CPU per frame at the median (the
+LPC and the roots of a degree-16 polynomial in ``feed``, 0.12 ms for the rest), 1-3 % of one
+core at 30 fps. Latency added: none (everything a frame uses is complete at the frame's end,
+before its MFCC frame).
 """
 
 from __future__ import annotations

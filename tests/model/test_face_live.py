@@ -311,10 +311,19 @@ def test_the_mouth_follows_the_words(runner):
 
 
 def test_robot_mouth_without_a_face_stage_follows_the_jaw():
+    from speechact.driver.sinks.robot import frame_targets
+    from speechact.model.frame import MotionFrame
+
     robot = load_robot(example_robot_path("dxl_upper_body"))
     mouth = robot.joint_names.index("mouth")
     rt = Retargeter(robot)
     p = np.zeros(layout.POSE_DIM)
     p[layout.JAW] = [0.1, 0.0, 0.0]
-    assert rt(p)[mouth] == pytest.approx(robot.joints[mouth].scale * 0.1)
-    assert rt(p, mouth_open=0.5)[mouth] == pytest.approx(robot.joints[mouth].scale * 0.5 * 0.3)
+    scale = robot.joints[mouth].scale
+    assert rt(p)[mouth] == pytest.approx(scale * 0.1)
+    assert rt(p, mouth_open=0.5)[mouth] == pytest.approx(scale * 0.5 * 0.3)
+    # the robot sink's per-frame targets take the frame's mouth openness when it has one
+    frame = MotionFrame(0.0, p, np.zeros(3), np.zeros(layout.EXPRESSION_DIM))
+    assert frame_targets(rt, frame)[mouth] == pytest.approx(scale * 0.1)
+    frame = MotionFrame(0.0, p, np.zeros(3), np.zeros(layout.EXPRESSION_DIM), mouth_open=0.0)
+    assert frame_targets(rt, frame)[mouth] == 0.0
