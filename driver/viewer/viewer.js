@@ -42,7 +42,8 @@ const state = {
   glRenderer: null, // the WebGL implementation drawing the page (a GPU, or SwiftShader)
   drawMs: null, // time the page spends in three.js's render call per draw (ms, smoothed)
   applyMs: null, // time to pose the body and robots per frame (ms, smoothed), without drawing
-  jawRad: 0,
+  jawRad: 0, // the stream's jaw pose (X, rad)
+  jawShown: 0, // the jaw as drawn: the pose, opened further by the frames' mouth_open
   jawMin: Infinity,
   jawMax: -Infinity,
   error: null,
@@ -203,6 +204,7 @@ async function loadBody() {
     mouth,
     mouthBase,
     eyes,
+    mouthFullJaw: meta.mouth_open_full_jaw_rad,
   };
   state.meshReady = true;
   overlayEl.hidden = true;
@@ -235,11 +237,18 @@ function poseBody(f) {
   state.jawRad = jaw;
   state.jawMin = Math.min(state.jawMin, jaw);
   state.jawMax = Math.max(state.jawMax, jaw);
-  // The mouth: its opening is the jaw's (angle x lever), or the face stage's mouth openness
-  // (frames' "mouth_open", 0..1 of the speaker's range, up to 3 cm) when larger; the visemes
-  // widen it (I, E) or round it (O, U). Blinks (frames' "blink", 1 = closed) close the eyes.
-  let open = Math.max(jaw, 0) * MOUTH_LEVER_M;
-  if (typeof f.mouth_open === "number") open = Math.max(open, 0.03 * Math.min(Math.max(f.mouth_open, 0), 1));
+  // The face stage's mouth openness (frames' "mouth_open", 0..1 of the speaker's range) opens
+  // the jaw at least as far as it opens a robot's mouth servo: the model's jaw barely moves.
+  let shown = jaw;
+  if (typeof f.mouth_open === "number") {
+    shown = Math.max(shown, body.mouthFullJaw * Math.min(Math.max(f.mouth_open, 0), 1));
+    const j = p.slice(3 * body.jaw, 3 * body.jaw + 3);
+    setAxisAngle(body.bones[body.jaw].quaternion, shown, j[1], j[2]);
+  }
+  state.jawShown = shown;
+  // The mouth opens with the jaw (angle x lever); the visemes widen it (I, E) or round it
+  // (O, U). Blinks (frames' "blink", 1 = closed) close the eyes.
+  const open = Math.max(shown, 0) * MOUTH_LEVER_M;
   let wide = 1;
   const v = f.visemes;
   if (v) wide = 1 + 0.3 * ((v.I || 0) + (v.E || 0)) - 0.35 * ((v.O || 0) + (v.U || 0));
