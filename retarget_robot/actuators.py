@@ -163,7 +163,10 @@ class MitModel:
 
 MIT_REPLY_FORMATS = {"ak": 6, "damiao": 8}
 
-# Dynamixel Protocol 2.0 model numbers (ROBOTIS e-Manual, "Model Number (0)") and no-load speeds.
+# Dynamixel Protocol 2.0 model numbers (ROBOTIS e-Manual, "Model Number (0)") and no-load speeds
+# (e-Manual "No Load Speed" at the recommended voltage: XL330-M077 383 rpm and XL330-M288 103 rpm
+# at 5 V, XL430-W250 57 rpm at 11.1 V, XC430-W150 67 rpm, XM430-W210 77 rpm, XM430-W350 46 rpm
+# and XM540-W270 30 rpm at 12 V). A description's max_velocity_rad_s above them is refused.
 DYNAMIXEL_MODELS: dict[str, DynamixelModel] = {
     m.name: m
     for m in (
@@ -198,6 +201,37 @@ MIT_MODELS: dict[str, MitModel] = {
         MitModel("DM-J4310", v_max_rad_s=30.0, t_max_nm=10.0, reply="damiao"),
     )
 }
+
+# Dynamixel X series Profile Acceleration (108): 0..32767 in units of 214.577 rev/min^2 (ROBOTIS
+# e-Manual, X-series control table): the fastest profile the servo itself can be told to run.
+DYNAMIXEL_PROFILE_ACCELERATION_TOP = 32767 * 214.577 * TWO_PI / 3600.0  # rad/s^2 (~12,270)
+
+
+def datasheet_limits(model: DynamixelModel | FeetechModel | MitModel) -> dict[str, tuple[float, str]]:
+    """The figures a description's speeds and accelerations are checked against, per key:
+    {key: (limit, where the figure comes from)}. A key without a figure is not checked.
+
+    - Dynamixel: ``max_velocity_rad_s`` <= the no-load speed (ROBOTIS e-Manual, "No Load Speed"
+      at the recommended voltage; the table above); ``max_acceleration_rad_s2`` <= the top of
+      Profile Acceleration (the e-Manual's 32767 x 214.577 rev/min^2).
+    - Feetech: ``max_velocity_rad_s`` <= the no-load speed (Feetech's s/60 deg figure; the table
+      above). No acceleration figure: Acceleration (41) = 0 is the servo's own "no ramp".
+    - MIT-mode: ``max_velocity_rad_s`` <= the velocity range of the MIT command (the firmware
+      default ``v_max_rad_s`` above: a faster speed cannot be expressed on the wire). The
+      vendors publish no acceleration figure.
+    """
+    if isinstance(model, DynamixelModel):
+        return {
+            "max_velocity_rad_s": (model.no_load_speed_rad_s, "no-load speed, ROBOTIS e-Manual"),
+            "max_acceleration_rad_s2": (
+                DYNAMIXEL_PROFILE_ACCELERATION_TOP,
+                "top of Profile Acceleration (108), ROBOTIS e-Manual",
+            ),
+        }
+    if isinstance(model, FeetechModel):
+        return {"max_velocity_rad_s": (model.no_load_speed_rad_s, "no-load speed, Feetech datasheet")}
+    return {"max_velocity_rad_s": (model.v_max_rad_s, "the MIT command's velocity range (firmware default)")}
+
 
 ACTUATOR_MODELS: dict[str, DynamixelModel | FeetechModel | MitModel] = {
     **DYNAMIXEL_MODELS,

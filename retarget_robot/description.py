@@ -45,6 +45,7 @@ from speechact.retarget_robot.actuators import (
     DynamixelModel,
     FeetechModel,
     MitModel,
+    datasheet_limits,
 )
 from speechact.retarget_robot.dynamixel_table import BAUD_RATES, BUS_WATCHDOG_UNIT_MS
 from speechact.retarget_robot.feetech_table import BAUD_RATES as FEETECH_BAUD_RATES
@@ -332,6 +333,14 @@ class JointConfig:
                 f"{w}: key 'neutral_rad' ({self.neutral_rad}) outside [min_rad, max_rad] = "
                 f"[{self.min_rad}, {self.max_rad}]"
             )
+        units = {"max_velocity_rad_s": "rad/s", "max_acceleration_rad_s2": "rad/s^2"}
+        for key, (top, source) in datasheet_limits(self.model).items():
+            v = getattr(self, key)
+            if v > top * (1 + 1e-9):
+                raise InputError(
+                    f"{w}: key {key!r} = {v:g} is above what model {self.model.name!r} can do: "
+                    f"{top:.4g} {units[key]} ({source})"
+                )
         lo, hi = self.reachable_rad
         if self.min_rad < lo - 1e-9 or self.max_rad > hi + 1e-9:
             raise InputError(

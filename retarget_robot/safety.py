@@ -370,9 +370,17 @@ class Supervisor:
     tracking count alone.
     """
 
-    def __init__(self, limits: JointLimits, safety: SafetyConfig, dt_s: float) -> None:
+    def __init__(
+        self,
+        limits: JointLimits,
+        safety: SafetyConfig,
+        dt_s: float,
+        *,
+        follow_trajectory: bool = True,
+    ) -> None:
         self.limits = limits
         self.safety = safety
+        self.follow_trajectory = follow_trajectory  # False: targets taken as standing still (benchmarks)
         self.filter = SafetyFilter(limits, dt_s)
         self.timeline = Timeline(len(limits))
         self.phase = WAITING
@@ -475,6 +483,8 @@ class Supervisor:
         sampled = self.timeline.sample_motion(now_s, self.filter.dt_s)
         assert sampled is not None  # RAMP and TRACK begin with a frame
         self.tau_s, live, live_v, live_a = sampled
+        if not self.follow_trajectory:
+            live_v = live_a = None
         nonfinite = ~np.isfinite(live)
         self.nan_held += int(nonfinite.sum())
         if self.phase == RAMP:
@@ -487,8 +497,11 @@ class Supervisor:
             target = self._ramp_from + a * (safe_live - self._ramp_from)
             target[nonfinite] = np.nan
             rate = min_jerk_rate(x) / self._ramp_s if x < 1.0 else 0.0
-            velocity = rate * (safe_live - self._ramp_from) + a * live_v
-            cmd = self.filter.step(target, 1.0, velocity, a * live_a)
+            if self.follow_trajectory:
+                velocity = rate * (safe_live - self._ramp_from) + a * live_v
+                cmd = self.filter.step(target, 1.0, velocity, a * live_a)
+            else:
+                cmd = self.filter.step(target, 1.0)
             self._count_clamps("ramp", np.where(nonfinite, 0, self.filter.cause))
             if a >= 1.0:
                 self._set_phase(TRACK, now_s)

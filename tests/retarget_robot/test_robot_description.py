@@ -213,7 +213,9 @@ def test_duplicate_key_is_refused_not_silently_widened(tmp_path):
     p = _edited(tmp_path, NECK, "{name: neck_pan,  id: 1, min_rad: -1.4, max_rad: 1.4, max_rad: 2.9,")
     msg = _text_error(p)
     assert "key 'max_rad' appears twice in joints[0] (name 'neck_pan')" in msg, msg
-    assert "line 34" in msg
+    text = example_robot_path("dxl_upper_body").read_text()
+    line = text[: text.index(NECK)].count("\n") + 1  # where neck_pan's entry is in the example
+    assert f"line {line}," in msg, msg
     p = _edited(tmp_path, "    baud: 1000000\n", "    baud: 1000000\n    baud: 57600\n")
     assert "key 'baud' appears twice in buses.dxl" in _text_error(p)
 
@@ -280,7 +282,9 @@ def test_not_utf8_is_one_line(tmp_path):
     p = tmp_path / "robot.yaml"
     p.write_bytes(example_robot_path("dxl_upper_body").read_bytes().replace(b"neck_pan", b"neck_p\xe4n", 1))
     msg = _text_error(p)
-    assert "not UTF-8" in msg and "0xe4" in msg and "line 34" in msg
+    text = example_robot_path("dxl_upper_body").read_text()
+    line = text[: text.index("neck_pan")].count("\n") + 1
+    assert "not UTF-8" in msg and "0xe4" in msg and f"line {line})" in msg, msg
 
 
 def test_billion_laughs_is_refused_quickly(tmp_path):
@@ -326,3 +330,37 @@ def test_file_size_is_capped_before_parsing(tmp_path):
     msg = _text_error(p)
     assert time.perf_counter() - t0 < 0.5
     assert "at most 262144 (256 KiB) are read" in msg
+
+
+@pytest.mark.parametrize(
+    "robot, joint, key, value, limit",
+    [
+        ("dxl_upper_body", "l_elbow", "max_velocity_rad_s", 7.0, "6 rad/s"),  # XL430-W250: 57 rpm
+        ("dxl_upper_body", "neck_pan", "max_velocity_rad_s", 5.0, "4.8 rad/s"),  # XM430-W350: 46 rpm
+        ("dxl_upper_body", "mouth", "max_acceleration_rad_s2", 20000.0, "1.227e+04 rad/s^2"),
+        ("so101_follower", "elbow_flex", "max_velocity_rad_s", 5.0, "4.7 rad/s"),  # STS3215
+        ("can_mit_arms", "l_elbow", "max_velocity_rad_s", 31.0, "30 rad/s"),  # DM-J4310 v range
+    ],
+)
+def test_speeds_above_the_datasheet_are_refused(tmp_path, robot, joint, key, value, limit):
+    from speechact.retarget_robot.actuators import datasheet_limits
+
+    raw = _raw(robot)
+    entry = next(j for j in raw["joints"] if j["name"] == joint)
+    entry[key] = value
+    msg = _error(tmp_path, raw)
+    model = load_robot(example_robot_path(robot)).joint(joint).model
+    assert f"joint {joint!r}" in msg and f"key {key!r}" in msg and f"= {value:g}" in msg, msg
+    assert model.name in msg and limit in msg, msg
+    top = datasheet_limits(model)[key][0]
+    entry[key] = top  # exactly the datasheet figure is allowed
+    assert load_robot(_write(tmp_path, raw)).joint(joint).__getattribute__(key) == top
+
+
+def test_every_example_is_within_its_servos_datasheets():
+    from speechact.retarget_robot.actuators import datasheet_limits
+
+    for name in ("dxl_upper_body", "can_mit_arms", "so101_follower"):
+        for j in load_robot(example_robot_path(name)).joints:
+            for key, (top, source) in datasheet_limits(j.model).items():
+                assert getattr(j, key) <= top, (name, j.name, key, source)
