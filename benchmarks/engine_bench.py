@@ -23,12 +23,24 @@ Rows (``"runner"``):
   prefix, the translator over every window, decoder, G_P and face over every frame). Timed for
   one chunk at several stream lengths; ``rtf_at_length`` = cost per chunk / 133 ms.
 - ``sliding_60s``: the same with only the last 60 s re-run: constant, at the 60 s cost.
+- ``paced`` / ``unpaced``: the whole live pipeline (features, voice activity, model, idle
+  shaping) over --paced-s of audio for each of --paced-block-ms, once pushed as fast as the
+  engine takes it and once paced in real time as a microphone delivers it (block i handed over
+  at t0 + (i + 1) x block, the thread sleeping in between, as in ``speechact demo``). Between
+  blocks the CPU's caches go cold, so paced work costs more than the same work unpaced.
+  ``stage_ms_per_window``: mean compute per code window of each stage (features, vad,
+  translator, decoder, gp, face, shaping = the idle stage incl. the frame levels) and
+  ``engine_other`` (the rest of ``push``: buffering, frames); ``rtf``: push compute / audio.
+  Window, lookahead and block sizes come from the model's metadata (``model.json``).
 
 ``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
 fewer RetNet layers); each row names the translator (audio encoder, onset, layers x width x heads).
 
     python benchmarks/engine_bench.py [--models small paper] [--minutes 60] [--block-ms 20]
         [--threads 1] [--baseline-s 60] [--lengths-s 10 30 60 120 300]
+        [--rows onnx torch regrow paced] [--paced-s 30] [--paced-block-ms 20 10]
+        [--model-dir DIR]   (an exported model instead of random weights, e.g. the bundled one;
+                             rows onnx and paced only)
 """
 
 from __future__ import annotations
@@ -188,6 +200,84 @@ def bench_onnx(model_dir: Path, speech, args, name: str) -> dict:
     }
 
 
+def stream_paced(engine: MotionEngine, audio: LoopedAudio, seconds: float, paced: bool) -> dict:
+    """Push ``seconds`` of audio, paced in real time or not; per-push compute and frame latency."""
+    block_s = audio.block / SAMPLE_RATE_HZ
+    blocks = int(seconds * SAMPLE_RATE_HZ) // audio.block
+    push_s, latency_s, late = np.empty(blocks), [], 0
+    stepped = np.zeros(blocks, bool)
+    t0 = time.monotonic()
+    for i in range(blocks):
+        x = audio.next()
+        if paced:  # block i is complete (recorded) at t0 + (i + 1) x block, as from a microphone
+            wait = t0 + (i + 1) * block_s - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                late += 1
+        arrival = time.monotonic()
+        t1 = time.perf_counter()
+        out = engine.push(x, arrival_s=arrival)
+        push_s[i] = time.perf_counter() - t1
+        if out:
+            done = time.monotonic()
+            latency_s.extend(done - f.origin_s for f in out)
+            stepped[i] = True
+    return {
+        "push_s": push_s,
+        "stepped": stepped,
+        "latency_s": np.asarray(latency_s),
+        "audio_s": blocks * block_s,
+        "late_blocks": late,
+    }
+
+
+def bench_paced(model_dir: Path, speech, args) -> list[dict]:
+    """The whole live pipeline, unpaced and paced in real time, per block size (rows)."""
+    runner = OnnxRunner(model_dir, threads=args.threads)
+    meta = runner.meta
+    window_ms = 1e3 * meta.w_m / layout.MOTION_FPS
+    rows = []
+    for block_ms in args.paced_block_ms:
+        block = round(block_ms * SAMPLE_RATE_HZ / 1000)
+        for paced in (False, True):
+            warm = MotionEngine(runner)  # first session runs are slow: warm up on a throw-away engine
+            stream_paced(warm, LoopedAudio(speech, block), 2.0, paced=False)
+            engine = MotionEngine(runner)
+            run = stream_paced(engine, LoopedAudio(speech, block), args.paced_s, paced=paced)
+            windows = len(engine.window_s.values)
+            totals = {k: float(sum(v.values)) for k, v in engine.stage_s.items()}
+            push_total = float(run["push_s"].sum())
+            per_window = {k: 1e3 * v / max(1, windows) for k, v in totals.items()}
+            per_window["engine_other"] = 1e3 * (push_total - sum(totals.values())) / max(1, windows)
+            rows.append(
+                {
+                    "runner": "paced" if paced else "unpaced",
+                    "threads": args.threads,
+                    "block_ms": 1e3 * block / SAMPLE_RATE_HZ,
+                    "audio_s": run["audio_s"],
+                    "windows": windows,
+                    "rtf": push_total / run["audio_s"],
+                    "stage_ms_per_window": per_window,
+                    "stage_rtf": {k: v / window_ms for k, v in per_window.items()},
+                    "push_ms": pct(run["push_s"]),
+                    # pushes that completed a window (the model ran) and the others (buffering)
+                    "window_push_ms": pct(run["push_s"][run["stepped"]]),
+                    "other_push_ms": pct(run["push_s"][~run["stepped"]]),
+                    "step_ms": pct(np.frombuffer(engine.window_s.values, np.float64)),
+                    "latency_ms": pct(run["latency_s"]),
+                    "late_blocks": run["late_blocks"],
+                    "algorithmic_latency_ms": {
+                        "window": window_ms,
+                        "mfcc_lookahead": 1e3 * lookahead_samples(meta.features) / SAMPLE_RATE_HZ,
+                        "block": 1e3 * block / SAMPLE_RATE_HZ,
+                        "model_lookahead": 1e3 * meta.lookahead_s,
+                    },
+                }
+            )
+    return rows
+
+
 def bench_torch(run_dir: Path, speech, args, name: str) -> dict:
     import torch
 
@@ -244,51 +334,81 @@ def bench_regrow(model_dir: Path, speech, args) -> list[dict]:
     return [growing, sliding]
 
 
+ROWS = ("onnx", "torch", "regrow", "paced")
+
+
+def model_sizes(tag: str, model_dir: Path) -> dict:
+    meta = json.loads((model_dir / "model.json").read_text())
+    tc = meta["translator"]["config"]
+    ret = tc["retention"]
+    return {
+        "model": tag,
+        "translator": {
+            "audio_encoder": tc.get("audio_encoder", "linear"),
+            "onset": tc.get("onset", False),
+            "lookahead_windows": tc.get("lookahead_windows", 0),
+            "retention": f"{ret['layers']}x{ret['dim']}x{ret['heads']}",
+        },
+        "features": meta["features"],  # the MFCC framing (its lookahead is in the rows)
+        "model_bytes": sum(g["bytes"] for g in meta["graphs"].values()),
+        "num_codes": meta["num_codes"],
+        "num_points": meta["num_points"],
+        "w_m": meta["w_m"],
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--models", nargs="+", default=["small", "paper"], help="model sizes (config/model)")
+    p.add_argument(
+        "--model-dir", help="an exported model directory (e.g. model/assets/default) instead of --models"
+    )
+    p.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS), help="which rows to run")
     p.add_argument("--minutes", type=float, default=60.0, help="length of the ONNX stream (default 60)")
     p.add_argument("--block-ms", type=float, default=20.0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--baseline-s", type=float, default=60.0, help="audio through the torch runner")
     p.add_argument("--lengths-s", type=float, nargs="+", default=[10.0, 30.0, 60.0, 120.0, 300.0])
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--paced-s", type=float, default=30.0, help="audio per paced / unpaced row (default 30)")
+    p.add_argument(
+        "--paced-block-ms", type=float, nargs="+", default=[20.0, 10.0], help="block sizes of the paced rows"
+    )
     p.add_argument("--work-dir", help="keep the random checkpoints and exports here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     args.progress = not args.no_progress
-    if args.minutes < 2:
+    if "onnx" in args.rows and args.minutes < 2:
         p.error("--minutes must be >= 2 (minute 1 vs the last minute)")
-    from speechact.model.export import export_model, write_random_checkpoints
-
+    if args.model_dir and set(args.rows) - {"onnx", "paced"}:
+        p.error("--model-dir runs the rows onnx and paced only (torch and regrow need a training run)")
     speech = real_speech()
-    work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="engine-bench-"))
     machine = {"arch": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()}
-    for name in args.models:
-        tag = Path(name).stem if name.endswith((".yaml", ".yml")) else name
-        run_dir = work / f"run-{tag}"
-        model_dir = work / f"model-{tag}"
-        if not (model_dir / "model.json").is_file():
-            write_random_checkpoints(run_dir, name, seed=0)
-            export_model(run_dir, model_dir, verify=False, progress=False)
-        meta = json.loads((model_dir / "model.json").read_text())
-        tc = meta["translator"]["config"]
-        ret = tc["retention"]
-        sizes = {
-            "model": tag,
-            "translator": {
-                "audio_encoder": tc.get("audio_encoder", "linear"),
-                "onset": tc.get("onset", False),
-                "lookahead_windows": tc.get("lookahead_windows", 0),
-                "retention": f"{ret['layers']}x{ret['dim']}x{ret['heads']}",
-            },
-            "model_bytes": sum(g["bytes"] for g in meta["graphs"].values()),
-            "num_codes": meta["num_codes"],
-            "num_points": meta["num_points"],
-            "w_m": meta["w_m"],
-        }
-        rows = [bench_onnx(model_dir, speech, args, name), bench_torch(run_dir, speech, args, name)]
-        rows += bench_regrow(model_dir, speech, args)
+    if args.model_dir:
+        targets = [(Path(args.model_dir).resolve().name, None, Path(args.model_dir))]
+    else:
+        from speechact.model.export import export_model, write_random_checkpoints
+
+        work = Path(args.work_dir) if args.work_dir else Path(tempfile.mkdtemp(prefix="engine-bench-"))
+        targets = []
+        for name in args.models:
+            tag = Path(name).stem if name.endswith((".yaml", ".yml")) else name
+            run_dir, model_dir = work / f"run-{tag}", work / f"model-{tag}"
+            if not (model_dir / "model.json").is_file():
+                write_random_checkpoints(run_dir, name, seed=0)
+                export_model(run_dir, model_dir, verify=False, progress=False)
+            targets.append((tag, run_dir, model_dir))
+    for tag, run_dir, model_dir in targets:
+        sizes = model_sizes(tag, model_dir)
+        rows = []
+        if "onnx" in args.rows:
+            rows.append(bench_onnx(model_dir, speech, args, tag))
+        if "torch" in args.rows:
+            rows.append(bench_torch(run_dir, speech, args, tag))
+        if "regrow" in args.rows:
+            rows += bench_regrow(model_dir, speech, args)
+        if "paced" in args.rows:
+            rows += bench_paced(model_dir, speech, args)
         load = {"loadavg_1min": os.getloadavg()[0]}  # other processes sharing the CPUs skew timings
         for row in rows:
             print(json.dumps({**sizes, **row, **machine, **load}), flush=True)

@@ -19,7 +19,11 @@ Pieces, from the bottom up:
   -> G_P -> poses + trans; face step (cache in/out) on the same MFCC frames -> jaw (written to
   ``poses[66:69]``) + 100 expressions. Beside the MFCC, on the same samples: the voice-activity
   detector (``speechact.model.vad``: a speaking probability per frame, ``MotionFrame.speech_prob``)
-  and each frame's level (dBFS); both are ready before the frame's MFCC, so they add no latency.
+  and each frame's level (dBFS); both are ready before the frame's MFCC, so they add no latency
+  (with the causal MFCC the detector reads its windows up to 32 ms earlier: ``vad`` "Framing").
+  Between code windows ``push`` only keeps the samples: these analyses run once per window, on
+  all its samples at once, so a live stream of 20 ms blocks pays one cold-cache pass per 133 ms
+  instead of one per block (the same values: every analysis is chunking-invariant).
   Last, the idle stage (``speechact.model.idle``): in non-speech the body settles into an idle
   played from real quiet motion; in speech the gestures are the model's, sized by the voice's
   loudness and by ``expressiveness``. Constant work per window, whatever the stream's length.
@@ -71,6 +75,7 @@ from speechact.model.features import (
     mfcc_frames,
     num_frames,
 )
+from speechact.model.features import frames_complete as features_frames_complete
 from speechact.model.frame import MotionFrame
 from speechact.model.idle import (
     LEVEL_FLOOR_DB,
@@ -717,32 +722,26 @@ class TimeSeries:
         return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-STAGES = ("features", "vad", "translator", "decoder", "gp", "face", "shaping")
+# Per-stage compute: features (MFCC), vad, the model's four graphs, shaping (the idle stage and
+# the frame levels it reads) and face_live (visemes, blinks, gaze).
+STAGES = ("features", "vad", "translator", "decoder", "gp", "face", "shaping", "face_live")
 
 
-def _check_vad_in_time(cfg: MfccConfig, window_samples: int) -> None:
-    """The speaking probability of a frame must be ready when its MFCC frame is (so that the
-    VAD adds no latency): true for the default features (n_fft 2048) and Silero's 512-sample
-    windows; a model exported with a much shorter MFCC window would break it."""
-    from speechact.model import features as feat
+def _vad_lag(cfg: MfccConfig, window_samples: int) -> int:
+    """The VAD's lag for this model's features (``speechact.model.vad.lag_for_features``): the
+    speaking probability of a frame is ready when its MFCC frame is, so the VAD adds no latency.
+    0 for the centred MFCC; < 512 samples (32 ms of speaking probability behind the audio) for
+    the causal MFCC, whose frames complete at their motion frame's end."""
     from speechact.model import vad
 
-    # The VAD's count only rises when a window completes, so the worst moments are just before
-    # that; two whole periods of the framings (25 windows = 24 frames for 512) cover them all.
-    period = SAMPLE_RATE_HZ // math.gcd(layout.MOTION_FPS * window_samples, SAMPLE_RATE_HZ)
-    ends = [m * window_samples - 1 for m in range(1, 2 * period + 2)]
-    if any(vad.frames_complete(s, window_samples) < feat.frames_complete(s, cfg) for s in ends):
-        raise InputError(
-            f"model features n_fft {cfg.n_fft}: the voice-activity detector's {window_samples}-sample "
-            "windows would finish after the MFCC frames (it needs n_fft >= 1024); pass vad=False"
-        )
+    return vad.lag_for_features(cfg, window_samples)
 
 
-def _open_vad(vad_backend):
+def _open_vad(vad_backend, cfg: MfccConfig):
     from speechact.model import vad
 
     backend = vad.SileroOnnxBackend() if vad_backend is None else vad_backend
-    return vad.VadStream(backend)
+    return vad.VadStream(backend, lag_samples=_vad_lag(cfg, int(backend.window_samples)))
 
 
 def _open_shaper(idle, expressiveness: float, seed: int) -> MotionShaper | None:
@@ -805,13 +804,15 @@ class MotionEngine:
         self._poses = np.zeros((w_m, layout.POSE_DIM), np.float32)
         self._vad = None
         if vad is not False:
-            self._vad = _open_vad(None if vad is True else vad)
-            _check_vad_in_time(meta.features, self._vad.window_samples)
+            self._vad = _open_vad(None if vad is True else vad, meta.features)
         elif idle is not False:
             raise InputError("the idle needs the voice-activity detector: pass vad=True or idle=False")
         self.expressiveness = check_expressiveness(expressiveness, "expressiveness (--expressiveness)")
         self._shaper = _open_shaper(idle, expressiveness, self.seed)
         self._level_stream = FrameLevelStream()  # per-frame dBFS for the loudness gain
+        # Samples not yet analysed (less than a window's worth plus a block): the features, the
+        # VAD, the levels and the face's audio analysis run once per code window, not per block
+        self._pending = np.zeros(4 * round(meta.window_s * SAMPLE_RATE_HZ) + 4096, np.float32)
         self.stage_s = {name: TimeSeries() for name in STAGES}
         self.window_s = TimeSeries()  # model compute per window (all stages but features)
         self.reset(self.seed)
@@ -828,6 +829,9 @@ class MotionEngine:
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
         self._state, self._dec_cache, self._face_cache = _zeros_state(self.meta)
         self._mfcc.reset()
+        self._received = 0  # samples pushed
+        self._pending_len = 0  # of them, not yet analysed (at the end of the stream so far)
+        self._shaping_feed_s = self._face_feed_s = 0.0  # audio analysis time, per-window stages
         self._filled = 0  # MFCC frames in self._window
         self._windows = 0  # windows decoded
         self._ahead: list[np.ndarray] = []  # lookahead: feature windows not yet decoded (T1a)
@@ -851,22 +855,62 @@ class MotionEngine:
         return self._frames_out
 
     def push(self, samples: np.ndarray, arrival_s: float | None = None) -> list[MotionFrame]:
-        """Feed 16 kHz mono float32 samples; return the frames completed by them (maybe none)."""
+        """Feed 16 kHz mono float32 samples; return the frames completed by them (maybe none).
+
+        The samples are checked and kept; the analysis (MFCC, VAD, levels, the face's audio)
+        runs when they complete a code window, on all the samples kept so far at once: the same
+        samples in the same order as block by block, so the same values (each analysis is
+        chunking-invariant), in one pass with warm caches instead of one cold pass per block.
+        """
         if self._finished:
             raise RuntimeError("MotionEngine.push after flush(): call reset() to start a new stream")
         origin = self._clock() if arrival_s is None else float(arrival_s)
-        t0 = time.perf_counter()
         x = np.asarray(samples, np.float32)
+        if x.ndim != 1:
+            raise ValueError(f"MfccStream.push expects 1-D mono samples, got shape {x.shape}")
+        if x.size and not np.isfinite(x).all():
+            i = int(np.flatnonzero(~np.isfinite(x))[0])
+            raise InputError(f"audio has a NaN/inf sample at stream sample {self._received + i}")
+        n = self._pending_len + x.shape[0]
+        if n > self._pending.shape[0]:
+            grown = np.zeros(max(2 * self._pending.shape[0], n), np.float32)
+            grown[: self._pending_len] = self._pending[: self._pending_len]
+            self._pending = grown
+        self._pending[self._pending_len : n] = x  # a copy: the caller may reuse its buffer
+        self._pending_len = n
+        self._received += x.shape[0]
+        # MFCC frames complete now (integer arithmetic, as MfccStream counts them); the VAD's
+        # are never fewer (its lag). Until they fill the window, nothing else is computed.
+        ready = features_frames_complete(self._received, self.meta.features)
+        if ready < self._mfcc.frames_emitted + self.meta.w_m - self._filled:
+            return []
+        return self._consume(self._analyse_pending(), origin, limit=None)
+
+    def _analyse_pending(self, end: bool = False) -> np.ndarray:
+        """Run the audio analyses on the kept samples; the MFCC frames that became complete.
+        end: the stream ends here (the VAD's flush)."""
+        times = self.stage_s
+        x = self._pending[: self._pending_len]
+        self._pending_len = 0
+        t0 = time.perf_counter()
         feats = self._mfcc.push(x)  # (k, F)
         t1 = time.perf_counter()
-        self.stage_s["features"].add(t1 - t0)
+        times["features"].add(t1 - t0)
         if self._vad is not None:
-            self._probs.extend(self._vad.feed(x))  # never fewer frames than the MFCC (checked)
-            self.stage_s["vad"].add(time.perf_counter() - t1)
+            self._probs.extend(self._vad.feed(x))  # never fewer frames than the MFCC (the lag)
+            if end:
+                self._probs.extend(self._vad.flush())  # frames up to num_frames(samples)
+            t2 = time.perf_counter()
+            times["vad"].add(t2 - t1)
+            t1 = t2
         if self._shaper is not None:
             self._levels.extend(self._level_stream.feed(x))  # complete at each frame's end
+            t2 = time.perf_counter()
+            self._shaping_feed_s += t2 - t1
+            t1 = t2
         self._face_live.feed(x)
-        return self._consume(feats, origin, limit=None)
+        self._face_feed_s += time.perf_counter() - t1
+        return feats
 
     def flush(self, arrival_s: float | None = None) -> list[MotionFrame]:
         """End of stream: complete the last window with silence; return the remaining frames, up to
@@ -874,17 +918,15 @@ class MotionEngine:
         if self._finished:
             raise RuntimeError("MotionEngine.flush called twice: call reset() to start a new stream")
         origin = self._clock() if arrival_s is None else float(arrival_s)
-        total = num_frames(self._mfcc.samples_received)
+        total = num_frames(self._received)
+        feats = [self._analyse_pending(end=True)]
         t0 = time.perf_counter()
-        n, d = self._mfcc.samples_received, self.meta.lookahead_windows  # + d windows of silence
+        n, d = self._received, self.meta.lookahead_windows  # + d windows of silence
         pad = padding_samples(n, self.meta.w_m, self.meta.features, extra_windows=d)
-        feats = [self._mfcc.push(np.zeros(pad, np.float32))] if pad else []
+        if pad:
+            feats.append(self._mfcc.push(np.zeros(pad, np.float32)))
         feats.append(self._mfcc.flush())
-        t1 = time.perf_counter()
-        self.stage_s["features"].add(t1 - t0)
-        if self._vad is not None:
-            self._probs.extend(self._vad.flush())  # frames up to `total`
-            self.stage_s["vad"].add(time.perf_counter() - t1)
+        self.stage_s["features"].add(time.perf_counter() - t0)
         self._finished = True
         return self._consume(np.concatenate(feats), origin, limit=total)
 
@@ -945,7 +987,8 @@ class MotionEngine:
             levels[:k] = self._levels[:k]
             del self._levels[:k]
             out_poses, out_trans, _ = self._shaper.process(self._poses, out_trans, probs, levels)
-            times["shaping"].add(time.perf_counter() - t5)
+            times["shaping"].add(time.perf_counter() - t5 + self._shaping_feed_s)
+            self._shaping_feed_s = 0.0
         frames = []
         for j in range(meta.w_m):
             n = self._frames_out
@@ -966,14 +1009,18 @@ class MotionEngine:
                 )
             )
             self._frames_out += 1
-        return self._face_live.apply(frames)
+        t6 = time.perf_counter()
+        frames = self._face_live.apply(frames)
+        times["face_live"].add(time.perf_counter() - t6 + self._face_feed_s)
+        self._face_feed_s = 0.0
+        return frames
 
     def stats(self) -> dict:
         """Windows and frames so far, and per-stage compute times (ms percentiles, totals in s)."""
         return {
             "windows": self._windows,
             "frames": self._frames_out,
-            "samples": self._mfcc.samples_received,
+            "samples": self._received,
             "speaker": self.speaker_name,
             "temperature": self.temperature,
             "seed": self.seed,
@@ -1094,9 +1141,10 @@ def generate_offline(
         from speechact.model import vad as vad_mod
 
         backend = _default_vad_backend() if vad is True else vad
-        _check_vad_in_time(meta.features, int(backend.window_samples))
+        lag = _vad_lag(meta.features, int(backend.window_samples))
         with _VAD_LOCK:  # one shared detector session: one clip at a time
-            probs = np.clip(vad_mod.speech_probabilities(x, backend), 0.0, 1.0).astype(np.float32)
+            probs = vad_mod.speech_probabilities(x, backend, lag_samples=lag)
+        probs = np.clip(probs, 0.0, 1.0).astype(np.float32)
     total = num_frames(x.shape[0])
     d = meta.lookahead_windows  # code n sees audio window n + d: d more windows of silence
     pad = padding_samples(x.shape[0], meta.w_m, meta.features, extra_windows=d)

@@ -10,36 +10,51 @@ Framing
 -------
 The detector scores fixed windows of ``window_samples`` samples (Silero: 512 = 32 ms at 16 kHz):
 window ``k`` covers samples ``[k W, (k + 1) W)``. Motion frame ``n`` covers the real-valued
-sample interval ``[n 16000/30, (n + 1) 16000/30)``, the same interval whose MFCC frame is
-centred in it. Its speaking probability is the mean of the probabilities of the windows that
-overlap that interval, each weighted by the length of the overlap (computed exactly, in units
-of 1/30 sample). With W = 512 a frame overlaps two or three windows.
+sample interval ``[n 16000/30, (n + 1) 16000/30)``. Its speaking probability is the mean of the
+probabilities of the windows that overlap that interval shifted back by ``lag`` samples,
+``[n 16000/30 - lag, (n + 1) 16000/30 - lag)`` (clipped at sample 0), each weighted by the
+length of the overlap (computed exactly, in units of 1/30 sample). With W = 512 a frame overlaps
+two or three windows.
 
 Frame ``n`` is complete once its last overlapping window has been scored, that is after
-``(ceil(16000 (n + 1) / (30 W))) W`` samples: at most W - 1 samples past the end of the
-frame. The MFCC frame of the same motion frame needs ``n_fft/2`` = 1024 samples past its
-centre (about 757 past the frame's end), so with the default features the speaking probability
-of a frame is always ready before its MFCC frame and adds no latency
-(:func:`frames_complete` >= ``features.frames_complete``, tested).
+``ceil((16000 (n + 1) / 30 - lag) / W) W`` samples: at most W - 1 - lag samples past the end of
+the frame. The lag exists so that the probability never holds up a frame's motion: the engine
+uses the smallest lag with which a frame's probability is ready no later than its MFCC frame
+(:func:`lag_for_features`). The centred MFCC frame needs ``n_fft/2`` = 1024 samples past its
+centre (about 757 past the frame's end): lag 0, the frame's own interval. The causal MFCC frame
+(``framing: causal``) is complete at the frame's end, so the detector reads the windows up to
+``lag`` (at most W - 1 = 511 samples, 32 ms) earlier: the speaking probability trails the audio
+by under 32 ms and the motion waits for nothing.
 
 ``flush()`` ends a stream the way ``MfccStream.flush`` does: the last, partial window is
 completed with zeros (silence) and every frame up to ``floor(samples * 30 / 16000)`` is
 returned. So ``speech_probabilities(x)`` (offline) equals any chunked ``feed`` + ``flush``
 exactly: the detector sees the same windows in the same order.
+
+Cost
+----
+Every window is one onnxruntime call (about 0.15 ms with warm caches). A call right after the
+thread slept -- a live stream handing over 20 ms blocks -- costs several times that (cold
+caches), so the engine feeds the detector the samples of a whole code window at once
+(:meth:`VadStream.feed` in any chunking gives the same windows in the same order, hence the
+same probabilities, bit for bit), and :meth:`SileroOnnxBackend.process_many` scores them in one
+loop over preallocated inputs.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from importlib import resources
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from speechact.model import features as _features
 from speechact.model.body.layout import MOTION_FPS
 from speechact.model.errors import InputError
-from speechact.model.features import SAMPLE_RATE_HZ, num_frames
+from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig, num_frames
 
 # Silero VAD's own decision threshold (its `get_speech_timestamps` default): a frame with a
 # probability at or above this is speech. Sinks and metrics that need a yes/no use it.
@@ -65,6 +80,9 @@ class VadBackend(Protocol):
     def process(self, window: np.ndarray) -> float:
         """Score one window, float32 (window_samples,) in [-1, 1]; the detector's state advances."""
         ...
+
+    # Optional: ``process_many(windows (k, window_samples)) -> (k,) float64``, exactly k calls
+    # of ``process`` in order (VadStream uses it when present).
 
     def reset(self) -> None:
         """Forget all audio: the next window starts a new stream."""
@@ -118,6 +136,8 @@ class SileroOnnxBackend:
         self._sr = np.array(SAMPLE_RATE_HZ, np.int64)
         w, c = SILERO_WINDOW_SAMPLES, SILERO_CONTEXT_SAMPLES
         self._input = np.zeros((1, c + w), np.float32)  # context then the window
+        self._outputs = ["output", "stateN"]
+        self._feeds = {"input": self._input, "state": None, "sr": self._sr}
         self.reset()
 
     def reset(self) -> None:
@@ -127,39 +147,94 @@ class SileroOnnxBackend:
     def process(self, window: np.ndarray) -> float:
         c = SILERO_CONTEXT_SAMPLES
         self._input[0, c:] = window
-        out, self._state = self._sess.run(
-            ["output", "stateN"], {"input": self._input, "state": self._state, "sr": self._sr}
-        )
+        self._feeds["state"] = self._state
+        out, self._state = self._sess.run(self._outputs, self._feeds)
         self._input[0, :c] = self._input[0, -c:]  # the next window's context
         return float(out.reshape(-1)[0])
 
+    def process_many(self, windows: np.ndarray) -> np.ndarray:
+        """Score ``k`` consecutive windows (k, 512): exactly ``k`` calls of :meth:`process` (the
+        same inputs in the same order, so the same probabilities), in one tight loop."""
+        c = SILERO_CONTEXT_SAMPLES
+        x, feeds, run, names = self._input, self._feeds, self._sess.run, self._outputs
+        out = np.empty(windows.shape[0], np.float64)
+        state = self._state
+        for i in range(windows.shape[0]):
+            x[0, c:] = windows[i]
+            feeds["state"] = state
+            p, state = run(names, feeds)
+            x[0, :c] = x[0, -c:]
+            out[i] = p.reshape(-1)[0]
+        self._state = state
+        return out
 
-def frame_window_weights(n: int, window_samples: int) -> tuple[int, np.ndarray]:
-    """Windows overlapping motion frame ``n`` and their overlap weights (summing to 1).
+
+def _check_lag(lag_samples: int) -> int:
+    lag = int(lag_samples)
+    if lag != lag_samples or not 0 <= MOTION_FPS * lag < SAMPLE_RATE_HZ:
+        raise ValueError(f"VAD lag must be a whole number of samples in [0, 16000/30), got {lag_samples!r}")
+    return lag
+
+
+def frame_window_weights(n: int, window_samples: int, lag_samples: int = 0) -> tuple[int, np.ndarray]:
+    """Windows overlapping motion frame ``n`` (shifted back by ``lag_samples``) and their overlap
+    weights (summing to 1).
 
     Returns ``(first_window, weights)``: windows ``first_window .. first_window + len - 1``. In
-    units of 1/30 sample (``MOTION_FPS``) frame n is ``[16000 n, 16000 (n + 1))`` and window k
-    ``[30 W k, 30 W (k + 1))``, so every overlap is an exact integer.
+    units of 1/30 sample (``MOTION_FPS``) frame n is ``[16000 n - 30 lag, 16000 (n + 1) - 30 lag)``
+    (clipped at 0: before the stream there is no window) and window k ``[30 W k, 30 W (k + 1))``,
+    so every overlap is an exact integer.
     """
     per_frame = SAMPLE_RATE_HZ  # 16000 units of 1/30 sample per frame
     per_window = MOTION_FPS * window_samples
-    lo, hi = per_frame * n, per_frame * (n + 1)
+    shift = MOTION_FPS * lag_samples
+    lo, hi = max(0, per_frame * n - shift), per_frame * (n + 1) - shift
     first, last = lo // per_window, -(-hi // per_window) - 1
     ks = np.arange(first, last + 1)
     overlap = np.minimum(hi, (ks + 1) * per_window) - np.maximum(lo, ks * per_window)
-    return int(first), overlap / float(per_frame)
+    return int(first), overlap / float(hi - lo)
 
 
-def windows_needed(frames: int, window_samples: int) -> int:
+def windows_needed(frames: int, window_samples: int, lag_samples: int = 0) -> int:
     """Windows that must be scored before frames ``0 .. frames - 1`` are complete."""
-    return -(-(SAMPLE_RATE_HZ * frames) // (MOTION_FPS * window_samples))
+    if frames <= 0:
+        return 0
+    return -(-(SAMPLE_RATE_HZ * frames - MOTION_FPS * lag_samples) // (MOTION_FPS * window_samples))
 
 
-def frames_complete(n_samples: int, window_samples: int = SILERO_WINDOW_SAMPLES) -> int:
+def frames_complete(n_samples: int, window_samples: int = SILERO_WINDOW_SAMPLES, lag_samples: int = 0) -> int:
     """Frames :meth:`VadStream.feed` has returned after ``n_samples`` samples in total."""
     windows = int(n_samples) // window_samples
-    # frame n is complete when windows_needed(n + 1) <= windows, i.e. 16000 (n+1) <= 30 W windows
-    return (MOTION_FPS * window_samples * windows) // SAMPLE_RATE_HZ
+    # frame n is complete when windows_needed(n + 1) <= windows, i.e.
+    # 16000 (n + 1) - 30 lag <= 30 W windows; never a frame not yet heard (at lag 0 never binds)
+    ready = (MOTION_FPS * (window_samples * windows + lag_samples)) // SAMPLE_RATE_HZ
+    return min(ready, num_frames(n_samples))
+
+
+def lag_for_features(cfg: MfccConfig, window_samples: int = SILERO_WINDOW_SAMPLES) -> int:
+    """The smallest lag (samples) with which every frame's speaking probability is complete no
+    later than its MFCC frame (``features.frames_complete``) for any stream length: 0 for the
+    centred MFCC (n_fft >= 1024), up to ``window_samples - 1`` for the causal one.
+
+    The detector's count only rises when a window completes, so the worst moments are just
+    before that, s = m W - 1; the framings repeat every 16000 / gcd(30 W, 16000) windows (25 for
+    512), so two periods past the MFCC's first frame cover them all."""
+    w = int(window_samples)
+    period = SAMPLE_RATE_HZ // math.gcd(MOTION_FPS * w, SAMPLE_RATE_HZ)
+    first = _features.frame_center_sample(0) + _features.lookahead_samples(cfg)
+    lag = 0
+    for m in range(1, 2 * period + 2 + -(-first // w)):
+        s = m * w - 1
+        need = _features.frames_complete(s, cfg)  # MFCC frames complete at s
+        # at s the detector has m - 1 windows: enough for `need` frames iff
+        # 16000 need - 30 lag <= 30 W (m - 1)
+        lag = max(lag, -(-(SAMPLE_RATE_HZ * need - MOTION_FPS * w * (m - 1)) // MOTION_FPS))
+    if MOTION_FPS * lag >= SAMPLE_RATE_HZ:
+        raise InputError(
+            f"the voice-activity detector's {w}-sample windows cannot keep up with the MFCC framing "
+            f"{cfg.framing!r} (a lag of {lag} samples, more than one motion frame)"
+        )
+    return lag
 
 
 class VadStream:
@@ -172,15 +247,25 @@ class VadStream:
     memory is bounded and the detector sees the same windows whatever the chunking.
 
     backend: a :class:`VadBackend` instance (default: a new :class:`SileroOnnxBackend`); the
-    stream owns its state from then on (``reset`` resets it).
+    stream owns its state from then on (``reset`` resets it). lag_samples: frame n reads the
+    windows of its interval shifted back by this many samples (module docstring, "Framing";
+    the engine takes :func:`lag_for_features` of its model's MFCC).
     """
 
-    def __init__(self, backend: VadBackend | None = None) -> None:
+    def __init__(self, backend: VadBackend | None = None, lag_samples: int = 0) -> None:
         self.backend = backend = SileroOnnxBackend() if backend is None else backend
         self.window_samples = w = int(backend.window_samples)
         if w < 1:
             raise ValueError(f"VAD backend window must be >= 1 sample, got {w}")
+        self.lag_samples = _check_lag(lag_samples)
         self._carry = np.zeros(w, np.float32)
+        self._many = getattr(backend, "process_many", None)
+        # The framings repeat every `_period` frames (= `_period_windows` windows: 24 and 25 for
+        # 512): frame n >= 1 has the windows and weights of frame n - _period, `_period_windows`
+        # windows on (the same integers, so the same floats). Frame 0 may be clipped at sample 0.
+        g = math.gcd(MOTION_FPS * w, SAMPLE_RATE_HZ)
+        self._period, self._period_windows = MOTION_FPS * w // g, SAMPLE_RATE_HZ // g
+        self._weights: dict[int, tuple[int, np.ndarray]] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -217,7 +302,7 @@ class VadStream:
             raise InputError(f"audio has a NaN/inf sample at stream sample {self._received + i}")
         self._consume(x.astype(np.float32, copy=False))
         self._received += x.shape[0]
-        return self._emit(frames_complete(self._received, self.window_samples))
+        return self._emit(frames_complete(self._received, self.window_samples, self.lag_samples))
 
     def flush(self) -> np.ndarray:
         """End of stream: complete the last window with zeros; return the frames left, up to
@@ -226,7 +311,7 @@ class VadStream:
             raise RuntimeError("VadStream.flush called twice: call reset() to start a new stream")
         self._finished = True
         stop = num_frames(self._received)
-        need = windows_needed(stop, self.window_samples)
+        need = windows_needed(stop, self.window_samples, self.lag_samples)
         scored = self._first_window + len(self._window_probs)
         if need > scored:
             self._consume(np.zeros(need * self.window_samples - self._received, np.float32))
@@ -245,6 +330,10 @@ class VadStream:
                 return
             self._window_probs.append(self.backend.process(self._carry))
             self._carry_len = 0
+        k = (n - i) // w
+        if k > 1 and self._many is not None:  # whole windows straight from the input, in order
+            self._window_probs.extend(self._many(x[i : i + k * w].reshape(k, w)).tolist())
+            i += k * w
         while i + w <= n:
             self._window_probs.append(self.backend.process(x[i : i + w]))
             i += w
@@ -254,26 +343,39 @@ class VadStream:
 
     def _emit(self, stop: int) -> np.ndarray:
         out = np.empty(max(0, stop - self._next), np.float32)
-        w = self.window_samples
         for j in range(out.shape[0]):
-            first, weights = frame_window_weights(self._next, w)
+            first, weights = self._frame_weights(self._next)
             probs = self._window_probs[first - self._first_window : first - self._first_window + len(weights)]
             out[j] = float(np.dot(weights, probs))
             self._next += 1
         # windows before the next frame's first are never read again
-        keep, _ = frame_window_weights(self._next, w)
+        keep, _ = self._frame_weights(self._next)
         drop = keep - self._first_window
         if drop > 0:
             del self._window_probs[:drop]
             self._first_window = keep
         return out
 
+    def _frame_weights(self, n: int) -> tuple[int, np.ndarray]:
+        """``frame_window_weights(n, W, lag)``, from a per-phase cache."""
+        if n < 1 + self._period:
+            return frame_window_weights(n, self.window_samples, self.lag_samples)
+        cycles, phase = divmod(n - 1, self._period)
+        hit = self._weights.get(phase)
+        if hit is None:
+            hit = self._weights[phase] = frame_window_weights(
+                1 + phase, self.window_samples, self.lag_samples
+            )
+        return hit[0] + cycles * self._period_windows, hit[1]
 
-def speech_probabilities(samples: np.ndarray, backend: VadBackend | None = None) -> np.ndarray:
+
+def speech_probabilities(
+    samples: np.ndarray, backend: VadBackend | None = None, lag_samples: int = 0
+) -> np.ndarray:
     """Offline speaking probability of a whole clip: (floor(len * 30 / 16000),) float32.
 
-    Exactly ``VadStream(backend).feed(samples)`` followed by ``flush()``.
+    Exactly ``VadStream(backend, lag_samples).feed(samples)`` followed by ``flush()``.
     """
-    stream = VadStream(backend)
+    stream = VadStream(backend, lag_samples)
     head = stream.feed(samples)
     return np.concatenate([head, stream.flush()])

@@ -484,3 +484,90 @@ def test_lookahead_model_streams_exactly_and_delays_its_frames_by_d_windows(tmp_
         assert origin == float(first), f"frame {index}"
     tail = engine.flush(arrival_s=1e6)
     assert len(seen) + len(tail) == num_frames(x.shape[0])
+
+
+def test_engine_analyses_the_audio_once_per_window_from_its_own_copy(onnx_runner, speech):
+    """Between windows push only keeps the samples; the MFCC, VAD, levels and face analysis run
+    once per code window on all of them (one warm pass instead of one cold pass per block). The
+    samples are copied at push: a caller that reuses its block buffer changes nothing."""
+    x = speech[:48000]
+    ref = MotionEngine(onnx_runner)
+    want = []
+    for i in range(0, x.shape[0], 320):
+        want += ref.push(x[i : i + 320].copy())
+    want += ref.flush()
+    engine = MotionEngine(onnx_runner)
+    buf = np.empty(320, np.float32)  # one buffer for every block, as audio callbacks do
+    got, empty = [], 0
+    for i in range(0, x.shape[0], 320):
+        buf[:] = x[i : i + 320]
+        out = engine.push(buf)
+        empty += not out
+        got += out
+        buf[:] = np.nan  # overwritten before the next block arrives
+    got += engine.flush()
+    assert len(got) == len(want) == num_frames(x.shape[0])
+    for f, g in zip(want, got):
+        for k in ("poses", "trans", "expressions", "speech_prob", "visemes", "blink", "mouth_open"):
+            np.testing.assert_array_equal(getattr(g, k), getattr(f, k), err_msg=f"frame {f.index} {k}")
+    windows = engine.stats()["windows"]
+    assert empty >= x.shape[0] // 320 - windows  # no frames between windows
+    # the features ran once per window (and at the flush), not once per block (150 blocks)
+    assert len(engine.stage_s["features"].values) <= windows + 1 < x.shape[0] // 320
+    assert len(engine.stage_s["vad"].values) <= windows + 1
+    assert engine.stats()["samples"] == x.shape[0]
+
+
+@pytest.fixture(scope="module")
+def causal(tmp_path_factory):
+    """The tiny model with the causal MFCC framing (frames complete at their frame's end)."""
+    import yaml
+
+    from speechact.model.export import export_model, write_random_checkpoints
+    from speechact.model.train_config import resolve_config_path
+    from tests.fakes.tiny_model import SPEAKERS, TinyModel
+
+    base = tmp_path_factory.mktemp("tiny-causal")
+    cfg = yaml.safe_load(resolve_config_path("tiny", "model").read_text())
+    cfg["features"] = {**(cfg.get("features") or {}), "framing": "causal"}
+    (base / "model.yaml").write_text(yaml.safe_dump(cfg))
+    write_random_checkpoints(base / "run", base / "model.yaml", speakers=SPEAKERS, seed=0)
+    export_model(base / "run", base / "model", progress=False, verify=False)
+    return TinyModel(base / "run", base / "model")
+
+
+def test_causal_features_model_streams_exactly_with_the_vad(causal, torch_runner, speech):
+    """Causal MFCC frames complete at their motion frame's end, up to 32 ms before Silero's
+    window over it: the engine reads the VAD with a lag instead of waiting for it, so frames
+    leave as soon as their MFCC is complete, and streaming = offline, speaking probabilities
+    bit for bit."""
+    from speechact.model import vad
+
+    r = OnnxRunner(causal.model_dir)
+    cfg = r.meta.features
+    assert cfg.framing == "causal"
+    lag = vad.lag_for_features(cfg)
+    assert 0 < lag < 512
+    x = speech[:48000]
+    ref = generate_offline(r, x)
+    np.testing.assert_array_equal(
+        ref["speech_prob"], np.clip(vad.speech_probabilities(x, lag_samples=lag), 0, 1).astype(np.float32)
+    )
+    assert ref["speech_prob"].max() > 0.9  # the detector hears the speech
+    for blocks in ([320], [1, 7, 5000, 13], [160]):
+        got = _stream(r, x, blocks)
+        np.testing.assert_array_equal(got["codes"], ref["codes"])
+        _assert_motion_close(got, ref, torch_runner, f"causal, blocks {blocks} vs offline")
+    engine = MotionEngine(r)
+    seen = {}
+    for i in range(0, x.shape[0], 320):
+        for f in engine.push(x[i : i + 320], arrival_s=float(i)):
+            seen[f.index] = (f.origin_s, f.speech_prob)
+    tail = engine.flush()
+    probs = [p for _, p in seen.values()] + [f.speech_prob for f in tail]
+    np.testing.assert_array_equal(np.array(probs, np.float32), ref["speech_prob"])
+    for index, (origin, _) in seen.items():
+        # the block that completed the window's last MFCC frame (at that frame's end): no wait
+        need = 4 * (index // 4 + 1)
+        first = next(i for i in range(0, x.shape[0], 320) if frames_complete(i + 320, cfg) >= need)
+        assert origin == float(first), f"frame {index}"

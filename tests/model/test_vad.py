@@ -195,3 +195,79 @@ def test_vad_runs_without_torch():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_batched_windows_give_exactly_the_per_block_probabilities(backend, speech):
+    """The engine feeds the detector a whole code window's samples at once (process_many over
+    the whole windows in them); a live stream hands over 20 ms blocks (one window at a time):
+    the same windows in the same order, so the very same probabilities."""
+    x = speech[:80_000]  # 5 s of real speech
+
+    def stream(block: int) -> np.ndarray:
+        s = vad.VadStream(backend)
+        parts = [s.feed(x[i : i + block]) for i in range(0, x.shape[0], block)]
+        return np.concatenate([*parts, s.flush()])
+
+    per_block = stream(320)  # 20 ms: never two windows in one feed
+    for block in (2133, 2134, 4267, x.shape[0]):  # a code window (133 ms) and more
+        np.testing.assert_array_equal(stream(block), per_block)
+    # process_many is process, window by window, bit for bit
+    windows = x[: 40 * 512].reshape(40, 512)
+    backend.reset()
+    many = backend.process_many(windows)
+    backend.reset()
+    one = np.array([backend.process(w) for w in windows])
+    np.testing.assert_array_equal(many, one)
+    assert many.shape == (40,) and 0.0 <= many.min() and many.max() <= 1.0
+
+
+def test_lag_keeps_the_probability_ready_for_the_causal_mfcc():
+    """Causal MFCC frames complete at their motion frame's end, before the 512-sample window
+    that covers it: the detector then reads its windows `lag` samples earlier (< 32 ms), the
+    smallest lag that never holds a frame up; the centred MFCC needs none."""
+    centred, causal = features.MfccConfig(), features.MfccConfig(framing="causal")
+    assert vad.lag_for_features(centred) == 0
+    lag = vad.lag_for_features(causal)
+    assert 0 < lag < 512
+    for n_samples in range(0, 60_000, 7):
+        ready = vad.frames_complete(n_samples, 512, lag)
+        assert features.frames_complete(n_samples, causal) <= ready <= features.num_frames(n_samples)
+    # and it is the smallest such lag
+    assert any(
+        vad.frames_complete(s, 512, lag - 1) < features.frames_complete(s, causal) for s in range(30_000)
+    )
+
+
+def test_frame_window_weights_with_a_lag_by_hand():
+    # lag 491: frame 0 is [-491, 42.33) -> clipped to [0, 42.33): window 0 alone
+    first, w = vad.frame_window_weights(0, 512, 491)
+    assert first == 0 and w.tolist() == [1.0]
+    # frame 1 is [42.33, 575.67): window 0 gives 469.67, window 1 63.67, of 533.33
+    first, w = vad.frame_window_weights(1, 512, 491)
+    assert first == 0
+    np.testing.assert_allclose(w * 1600 / 3, [512 - (1600 / 3 - 491), 3200 / 3 - 491 - 512])
+    for n in range(1, 200):
+        _, w = vad.frame_window_weights(n, 512, 491)
+        assert w.sum() == pytest.approx(1.0) and (w > 0).all() and 2 <= w.size <= 3
+    with pytest.raises(ValueError, match="lag"):
+        vad.VadStream(CountingBackend(), lag_samples=534)
+
+
+@settings(max_examples=20, deadline=None)
+@given(cuts=st.lists(st.integers(min_value=0, max_value=20_000), max_size=10))
+def test_any_chunking_with_a_lag_gives_the_offline_probabilities(cuts):
+    x = np.full(20_000, 0.1, np.float32)
+    offline = vad.speech_probabilities(x, CountingBackend(), lag_samples=491)
+    assert offline.shape == (features.num_frames(20_000),)
+    b = CountingBackend()
+    s = vad.VadStream(b, lag_samples=491)
+    bounds = [0, *sorted(cuts), x.shape[0]]
+    parts = [s.feed(x[a:c]) for a, c in zip(bounds, bounds[1:])]
+    parts.append(s.flush())
+    np.testing.assert_array_equal(np.concatenate(parts), offline)
+    # every whole window is scored as it arrives; flush pads one only if a frame still needs it
+    assert len(b.seen) == max(x.shape[0] // 512, vad.windows_needed(offline.shape[0], 512, 491))
+    # frame n's probability is frame n's at lag 0 read from the windows 491 samples earlier
+    first, w = vad.frame_window_weights(10, 512, 491)
+    probs = [(k % 10) / 10 for k in range(first, first + w.size)]
+    assert offline[10] == pytest.approx(float(np.dot(w, probs)), abs=1e-7)
