@@ -76,7 +76,7 @@ FORMANT_MAX_BANDWIDTH_HZ = 500.0
 F1_RANGE_HZ = (200.0, 1100.0)
 F2_RANGE_HZ = (600.0, 3200.0)
 # Mean F1, F2 (Hz) of American English vowels, men and women averaged: Hillenbrand, Getty,
-# Clark & Wheeler (1995), JASA 97(5), 3099-3111, table of vowel averages (rounded):
+# Clark & Wheeler (1995), JASA 97(5), 3099-3111, their table of vowel averages (rounded here):
 # /ɑ/ hod (men 768/1333, women 936/1551), /i/ heed (342/2322, 437/2761), /u/ who'd (378/997,
 # 459/1105), /ɛ/ head (580/1799, 731/2058), /o/ hoed (497/910, 555/1035).
 VOWEL_FORMANTS_HZ = {
@@ -106,17 +106,18 @@ MOUTH_ATTACK = 0.8  # one-pole weights per frame: opening is fast, closing a lit
 MOUTH_RELEASE = 0.5
 
 # --- blinks ----------------------------------------------------------------------------------
-# Spontaneous blink rate: Bentivoglio et al. (1997), Mov Disord 12(6):1028-1034, 150 healthy
-# adults: 17 /min at rest (SD 13), 26 /min in conversation (SD 15), 4.5 /min reading.
+# Spontaneous blink rate: Bentivoglio et al. (1997), "Analysis of blink rate patterns in normal
+# subjects", Mov Disord 12(6):1028-1034, 150 healthy adults: mean 17 /min at rest, 26 /min in
+# conversation, 4.5 /min reading (individual rates vary widely around these means).
 BLINK_RATE_REST_PER_MIN = 17.0
 BLINK_RATE_SPEAKING_PER_MIN = 26.0
 # Inter-blink intervals are right-skewed (a gamma of shape ~2-3 fits them); a refractory
 # minimum keeps two blinks from merging.
 BLINK_INTERVAL_GAMMA_SHAPE = 3.0
 BLINK_MIN_INTERVAL_S = 0.6
-# Duration of a spontaneous blink: 100-400 ms (e.g. Schiffman, Sensation and Perception, 2001;
-# VanderWerf et al. 2003, J Neurophysiol 89:2784-2796, measure ~ 100-300 ms lid movements);
-# closing is faster than opening: about one third of the blink closes, two thirds reopen.
+# Duration of a blink: 100-400 ms (Schiffman, Sensation and Perception, 5th ed. 2001, as widely
+# cited); the lid closes faster than it reopens (VanderWerf et al. 2003, J Neurophysiol
+# 89:2784-2796): here one third of the blink closes, two thirds reopen.
 BLINK_DURATION_S = (0.15, 0.30)
 BLINK_CLOSE_FRACTION = 1.0 / 3.0
 HEAD_FAST_RAD_S = 1.5  # head angular speed above which a due blink waits

@@ -116,22 +116,26 @@ def test_visemes_vary_in_real_speech_and_are_zero_in_silence():
 
 
 @pytest.mark.parametrize(
-    ("speech_prob", "rate", "sd"),
+    ("speech_prob", "rate"),
     [
-        (0.0, face_live.BLINK_RATE_REST_PER_MIN, 13.0),  # Bentivoglio et al. 1997: 17 +- 13 /min
-        (1.0, face_live.BLINK_RATE_SPEAKING_PER_MIN, 15.0),  # in conversation: 26 +- 15 /min
+        (0.0, 17.0),  # Bentivoglio et al. 1997: mean 17 /min at rest
+        (1.0, 26.0),  # and 26 /min in conversation
     ],
 )
-def test_blink_rate_and_duration_over_a_long_clip(speech_prob, rate, sd):
+def test_blink_rate_and_duration_over_a_long_clip(speech_prob, rate):
+    assert rate == (
+        face_live.BLINK_RATE_SPEAKING_PER_MIN if speech_prob else face_live.BLINK_RATE_REST_PER_MIN
+    )
     minutes = 8
     frames = minutes * 60 * FPS
     face = FaceLive(seed=3)
     face.feed(np.zeros(frames * 16000 // FPS + 1000, np.float32))  # the rate needs no audio
     closure = np.array([face.frame(np.zeros(layout.POSE_DIM), speech_prob)[1][0] for _ in range(frames)])
     blinks = _onsets(closure).shape[0] / minutes
-    assert rate - sd <= blinks <= rate + sd, f"{blinks:.1f} blinks/min"
-    # A renewal process with a mean interval of 60/rate s: 8 minutes pin the rate to ~ +-15 %.
-    assert abs(blinks - rate) < 0.2 * rate, f"{blinks:.1f} blinks/min, aimed at {rate}"
+    # A renewal process with a mean interval of 60/rate s and a coefficient of variation < 0.6:
+    # over 8 minutes (~140-210 blinks) the count's spread is ~ +-5 %; 20 % is a safe bound that
+    # still separates rest (17) from conversation (26).
+    assert abs(blinks - rate) < 0.2 * rate, f"{blinks:.1f} blinks/min, the literature's mean is {rate}"
     durations_s = np.array(_runs(closure)) / FPS
     # 100-400 ms (module constants' sources), sampled at 30 fps: within one frame of the range.
     assert durations_s.min() >= 0.1 - 1 / FPS and durations_s.max() <= 0.4, durations_s
