@@ -38,7 +38,7 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
-TIMEOUT_MS = 20_000
+TIMEOUT_MS = 60_000  # a bound for a loaded CI host; the test takes ~15 s
 TOKEN = "t0k3n"  # the page passes its own ?token= on to the WebSocket
 SHOTS_DIR = os.environ.get("SPEECHACT_VIEWER_SHOTS")  # keep the screenshots here, if set
 
