@@ -498,9 +498,19 @@ function onHello(hello) {
     robotsEl.hidden = false;
     for (const r of hello.robots) robotTable(r);
   }
+  // (after a reconnect the server may be another session, with other robots)
+  for (const name of Object.keys(robots)) {
+    if (JSON.stringify(robots[name].chain) !== JSON.stringify(robotLinks[name])) {
+      world.remove(robots[name].group);
+      delete robots[name];
+    }
+  }
   let slot = 0;
-  for (const [name, chain] of Object.entries(robotLinks)) if (!robots[name]) buildRobot(name, chain, slot++);
-  if (framed) frameAll();
+  for (const [name, chain] of Object.entries(robotLinks)) {
+    if (!robots[name]) buildRobot(name, chain, slot);
+    robots[name].group.userData.slot = slot++;
+  }
+  if (framed && !userMoved) frameAll();
 }
 
 function onFrame(f) {
