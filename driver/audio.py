@@ -527,6 +527,36 @@ class _Recent:
 # PortAudio's time_info (stream clock) is trusted when the ADC/DAC time it gives lies within this
 # of the callback's own time; otherwise (a host API that gives zeros) the callback time is used.
 PA_TIME_SANE_S = 2.0
+
+
+class PaClock:
+    """PortAudio's stream clock (``time_info``) moved onto ``time.monotonic()``.
+
+    The offset is the smallest ``monotonic - currentTime`` over the last ``n`` callbacks: a
+    Python callback that runs late (the GIL, a busy CPU) only makes that difference larger, so
+    the least delayed callback gives the truest offset. PortAudio's clock may be the wall clock
+    (ALSA's): a step of it is followed at once when forward, within ``n`` callbacks when back.
+    """
+
+    def __init__(self, n: int = 256) -> None:
+        from collections import deque
+
+        self._recent: deque = deque(maxlen=n)
+
+    def to_monotonic(self, time_info, field: str, now: float) -> float | None:
+        """``time_info.<field>`` (an ADC or DAC time) on the monotonic clock, or None when
+        PortAudio gives no usable time (zeros, or further than PA_TIME_SANE_S from now)."""
+        try:
+            pa_now = float(time_info.currentTime)
+            t = float(getattr(time_info, field))
+        except (AttributeError, TypeError, ValueError):
+            return None
+        if not (np.isfinite(pa_now) and np.isfinite(t)) or t <= 0 or abs(pa_now - t) >= PA_TIME_SANE_S:
+            return None
+        self._recent.append(now - pa_now)
+        return t + min(self._recent)
+
+
 DEFAULT_MIC_LATENCY = "low"
 FIRST_BLOCK_TIMEOUT_S = 5.0
 
@@ -542,8 +572,8 @@ class MicAudioSource:
     PortAudio's callback puts each piece on a bounded queue (about 2 s; a full queue drops the
     piece and counts it) with its arrival time: the time its last sample was at the ADC
     (``time_info.inputBufferAdcTime`` + the piece's length, moved from PortAudio's stream clock
-    onto ``time.monotonic()`` through the callback's ``currentTime``), so that the latency the
-    engine reports includes the device's buffering. ``input_latency_ms`` in the stats is that
+    onto ``time.monotonic()`` by ``PaClock``), so that the latency the engine reports includes
+    the device's buffering and any delay of the callback itself. ``input_latency_ms`` in the stats is that
     buffering (callback time - ADC time of the piece's last sample). ``blocks()`` waits
     ``first_block_timeout_s`` for the first piece (a device through ALSA's PulseAudio plugin
     may take 1-2 s to start) and ``queue_timeout_s`` between pieces, and raises ``InputError``
@@ -587,6 +617,7 @@ class MicAudioSource:
         self.status_flags = 0
         self.adc_time_used = 0  # callbacks whose arrival came from PortAudio's ADC time
         self._input_latency = _Recent()
+        self._pa_clock = PaClock()
         self._stream = None
         self._stream_latency_s: float | None = None
         self._started_s: float | None = None
@@ -597,13 +628,10 @@ class MicAudioSource:
         if status:
             self.status_flags += 1
         arrival = now
-        try:
-            lag = float(time_info.currentTime) - float(time_info.inputBufferAdcTime)
-        except (AttributeError, TypeError, ValueError):
-            lag = None
-        if lag is not None and float(time_info.inputBufferAdcTime) > 0 and 0.0 <= lag < PA_TIME_SANE_S:
-            # ADC time of the piece's first sample, on the monotonic clock, + its length.
-            arrival = min(now, now - lag + frames / self.rate_hz)
+        adc = self._pa_clock.to_monotonic(time_info, "inputBufferAdcTime", now)
+        if adc is not None:
+            # The ADC time of the piece's first sample + its length: when its last sample was heard.
+            arrival = min(now, adc + frames / self.rate_hz)
             self.adc_time_used += 1
         self._input_latency.add(now - arrival)
         try:

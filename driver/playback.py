@@ -12,11 +12,15 @@ arrival times does not tear the audio; a block whose own due time is more than `
 away from where the timeline would put it (the source paused, or its clock drifted) restarts
 the timeline there (``resyncs``). PortAudio's callback asks for the samples of one output
 buffer; the time its first sample reaches the DAC is ``time_info.outputBufferDacTime``, moved
-from PortAudio's stream clock onto the monotonic clock through ``currentTime``, so the
-device's output latency is compensated. The callback fills what is due and silence where
-nothing is; audio whose time has already passed when it comes (pushed too late: the delay is
-smaller than the source's latency) is dropped, so the delay stays fixed (``late_blocks``,
-``late_s``). Where the device does not take 16 kHz, soxr resamples to its default rate.
+from PortAudio's stream clock onto the monotonic clock (``speechact.driver.audio.PaClock``),
+so the device's output latency is compensated. The output side follows the DAC times the same
+way: it plays on contiguously and re-places itself (``resyncs``) after an output underflow
+(the device's own timeline restarted), when a DAC time is more than ``RESYNC_S`` off, or when
+it stays more than ``DRIFT_S`` off for ``DRIFT_CALLBACKS`` buffers. The callback fills what is
+due and silence where nothing is; audio whose time has already passed when it comes (pushed
+too late: the delay is smaller than the source's latency plus the device's) is dropped, so the
+delay stays fixed (``late_blocks``, ``late_s``). Where the device does not take 16 kHz, soxr
+resamples to its default rate.
 
 ``stats()``: ``played_s`` (audio played), ``silence_s``, ``underruns`` (PortAudio's
 output-underflow flags: the device ran dry), ``late_blocks``/``late_s``, ``resyncs``,
@@ -38,7 +42,7 @@ from collections.abc import Callable
 import numpy as np
 
 from speechact.driver.audio import (
-    PA_TIME_SANE_S,
+    PaClock,
     _one_line,
     _Recent,
     host_api_name,
@@ -49,15 +53,21 @@ from speechact.driver.audio import (
 from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 
-# A pushed block more than this off the contiguous timeline restarts it (a pause or drift).
+# A pushed block more than this off the contiguous timeline restarts it (a pause or drift), and
+# so does an output buffer whose DAC time is this far from where the timeline is.
 RESYNC_S = 0.040
+# ... or more than DRIFT_S off for DRIFT_CALLBACKS output buffers in a row (the device clock
+# drifting from the monotonic one, or a step in the device timeline that was not flagged).
+DRIFT_S = 0.004
+DRIFT_CALLBACKS = 10
 # The output buffer (frames per callback) in seconds: small, so the fill follows the timeline
 # closely; the device's buffering (PortAudio's latency) comes on top.
 OUTPUT_BLOCK_S = 0.010
-# PortAudio's "high" output latency: the delay compensates whatever the device buffers, so a
-# larger buffer costs nothing but headroom in delay_s, and through ALSA's PulseAudio plugin
-# "low" (20 ms) underran dozens of times in 3 s where "high" (50-60 ms) did not once.
-DEFAULT_LATENCY = "high"
+# PortAudio's output latency (seconds): the delay compensates whatever the device buffers, so a
+# larger buffer costs nothing but headroom in delay_s. Through ALSA's PulseAudio plugin "low"
+# (20 ms) underran dozens of times in 3 s, "high" (40 ms) a few times on a busy machine; 100 ms
+# leaves the stream's delay (about 230 ms with the bundled model) room for the block and a margin.
+DEFAULT_LATENCY = 0.1
 DRAIN_TIMEOUT_S = 5.0
 # Queued audio beyond this is refused (a producer far ahead of real time, or a stuck device).
 MAX_QUEUED_S = 30.0
@@ -116,6 +126,8 @@ class Playback:
         self.callbacks = 0
         self.dac_time_used = 0
         self._out_latency = _Recent()
+        self._pa_clock = PaClock()
+        self._off_run = 0  # consecutive callbacks whose DAC time is off by more than DRIFT_S
         self._error = _Recent()
         self._stream_latency_s: float | None = None
         self._closed = False
@@ -173,11 +185,13 @@ class Playback:
 
     # -- the producer side --------------------------------------------------------------------
 
-    def push(self, block: np.ndarray, arrival_s: float) -> None:
+    def push(self, block: np.ndarray, arrival_s: float | None) -> None:
         """Schedule ``block`` (16 kHz mono float32) so its last sample leaves the DAC at
-        ``arrival_s + delay_s``."""
+        ``arrival_s + delay_s`` (``arrival_s`` None: now)."""
         if self._stream is None:
             raise RuntimeError("Playback.push before open() or after close()")
+        if arrival_s is None:
+            arrival_s = self._clock()
         x = np.asarray(block, np.float32).reshape(-1)
         if x.size == 0:
             return
@@ -214,15 +228,13 @@ class Playback:
     def _callback(self, outdata, frames, time_info, status) -> None:
         now = self._clock()
         self.callbacks += 1
-        if status.output_underflow:
-            self.underruns += 1
-        dac = now
-        try:
-            ahead = float(time_info.outputBufferDacTime) - float(time_info.currentTime)
-        except (AttributeError, TypeError, ValueError):
-            ahead = None
-        if ahead is not None and float(time_info.outputBufferDacTime) > 0 and 0.0 <= ahead < PA_TIME_SANE_S:
-            dac = now + ahead
+        underflow = bool(status.output_underflow)
+        if underflow:
+            self.underruns += 1  # the device ran dry: its timeline restarted, follow it
+        dac = self._pa_clock.to_monotonic(time_info, "outputBufferDacTime", now)
+        if dac is None:
+            dac = now
+        else:
             self.dac_time_used += 1
         self._out_latency.add(dac - now)
         out = outdata[:, 0]
@@ -233,12 +245,20 @@ class Playback:
                 self.silence += frames
                 return
             measured = round((dac - self._t0) * rate)  # where the DAC is on the timeline
-            if self._play_at is None or abs(measured - self._play_at) > RESYNC_S * rate:
+            off = measured - self._play_at if self._play_at is not None else 0
+            self._off_run = self._off_run + 1 if abs(off) > DRIFT_S * rate else 0
+            if (
+                self._play_at is None
+                or underflow
+                or abs(off) > RESYNC_S * rate
+                or self._off_run >= DRIFT_CALLBACKS
+            ):
                 if self._play_at is not None:
                     self.resyncs += 1
                 self._play_at = measured
+                self._off_run = 0
             else:
-                self._error.add((measured - self._play_at) / rate)
+                self._error.add(off / rate)
             lo, hi = self._play_at, self._play_at + frames
             filled = 0
             chunks = self._chunks
