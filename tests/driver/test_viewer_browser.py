@@ -289,3 +289,40 @@ def test_robot_links_follow_the_retargeting_conventions(name):
             down = np.array([0.0, -1.0, 0.0])
             np.testing.assert_allclose(got[f"{side}_upper_arm"] @ down, want_u @ down, atol=1e-9)
             np.testing.assert_allclose(got[f"{side}_forearm"] @ down, want_f @ down, atol=1e-9)
+
+
+def test_the_page_skinning_reproduces_the_body_model():
+    """Linear blend skinning as the page does it, from /body.* and the frames' poses alone,
+    gives mannequin-x's own posed mesh (away from the chin, which the page adds to the jaw)."""
+    from speechact.driver.sinks.viewer_scene import body_mesh
+    from speechact.model.body.models import load_body_model
+    from speechact.model.body.skeleton import Skeleton
+
+    meta_raw, data = body_mesh()
+    meta = json.loads(meta_raw)
+    fields = {f["name"]: f for f in meta["fields"]}
+
+    def arr(name, dtype):
+        f = fields[name]
+        return np.frombuffer(data, dtype, count=f["count"], offset=f["offset"]).reshape(-1, f["item_size"])
+
+    rest, ji, w = arr("position", "<f4").astype(np.float64), arr("skinIndex", "u1"), arr("skinWeight", "<f4")
+    bind = np.asarray(meta["bind_joints_m"]).reshape(55, 3)
+    offsets = bind.copy()
+    offsets[1:] -= bind[np.asarray(meta["parents"][1:])]
+    skel = Skeleton(bind, offsets, np.asarray(meta["hand_mean_aa"]).reshape(30, 3))
+    take = np.load(TAKE1.with_suffix(".npz"))
+    t = [0, 150, 299]
+    poses, trans = take["poses"][t], take["trans"][t]
+    pos, rot = skel.forward(poses, trans)  # (T, 55, 3), (T, 55, 3, 3): the bones' world transforms
+    rel = rest[:, None, :] - bind[ji]  # (V, 4, 3)
+    got = np.einsum("tvkij,vkj->tvki", rot[:, ji], rel) + pos[:, ji]
+    got = np.einsum("tvki,vk->tvi", got, w)
+    want = load_body_model().vertices(poses, trans, np.zeros(10))
+    off_jaw = ~((ji == 22) & (w > 0)).any(1)
+    # bind joints are rounded to 1e-6 m in the JSON, and that error adds up along the longest
+    # chain (21 joints to a fingertip); the float32 vertices round at 2**-24 * 1.5 m.
+    tol = 2 * 21 * 0.5e-6 + 1.5 * 2**-24
+    assert np.abs(got[:, off_jaw] - want[:, off_jaw]).max() < tol
+    # On the chin the jaw joint (rotated by the take's small jaw pose) takes over smoothly.
+    assert np.abs(got[:, ~off_jaw] - want[:, ~off_jaw]).max() < 0.01
