@@ -518,7 +518,7 @@ def session_from_args(
     paced: bool,
     released: Sequence = (),
     play_auto: bool,
-    out=sys.stderr,
+    out=None,
 ) -> SyncSession | None:
     """The stream's ``SyncSession`` from the options, or None (not paced, ``--delay-ms off``).
 
@@ -527,6 +527,7 @@ def session_from_args(
     --play-device. Prints L and the playback choice on ``out``."""
     from speechact.model.errors import InputError
 
+    out = out if out is not None else sys.stderr
     delay = parse_delay_ms(getattr(args, "delay_ms", None))
     play = getattr(args, "play", None)
     device = _device(getattr(args, "play_device", None))

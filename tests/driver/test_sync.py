@@ -352,3 +352,47 @@ def test_without_sync_nothing_changes():
     stats = run_stream(BurstSource(session, windows=2), [sink], out=open("/dev/null", "w"))
     assert [f.due_s for _, f in sink.got] == [None] * 8
     assert "playback_delay_ms" not in stats and "sync" not in stats
+
+
+# ----------------------------------------------------------------------------- the command line
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from tests.fakes.tiny_model import tiny_model
+
+    return tiny_model(tmp_path_factory)
+
+
+def test_stream_states_its_delay_presents_the_viewer_at_due_and_fast_is_unchanged(tiny, tmp_path, capsys):
+    import json
+
+    from speechact.driver.cli import main
+    from speechact.model.runtime import MotionEngine, OnnxRunner
+    from tests.conftest import TAKE1
+
+    wav = str(TAKE1.with_suffix(".wav"))
+    base = ["stream", "--audio", wav, "--model", str(tiny.model_dir), "--quiet"]
+    assert main([*base, "--duration", "1.5", "--viewer", "0", "--stats-json", str(tmp_path / "a.json")]) == 0
+    s = json.loads((tmp_path / "a.json").read_text())
+    alg = sync.engine_latency_s(MotionEngine(OnnxRunner(tiny.model_dir)))
+    assert s["playback_delay_ms"] == pytest.approx(1e3 * alg + 20.0 + sync.MARGIN_MS)
+    assert s["sync"]["algorithmic_ms"] == pytest.approx(1e3 * alg)
+    rel = s["sync"]["release"]
+    assert rel["sinks"] == ["viewer"] and rel["released"] == s["frames"] == 45  # drained at the end
+    assert s["late_frames"] == rel["late_frames"] and s["release_jitter_ms"]["p50"] is not None
+    assert f"playback delay {s['playback_delay_ms']:.0f} ms" in capsys.readouterr().err
+
+    assert (
+        main([*base, "--duration", "0.5", "--delay-ms", "300", "--stats-json", str(tmp_path / "b.json")]) == 0
+    )
+    assert json.loads((tmp_path / "b.json").read_text())["playback_delay_ms"] == pytest.approx(300.0)
+
+    assert (
+        main([*base, "--fast", "--record", str(tmp_path / "r.npz"), "--stats-json", str(tmp_path / "c.json")])
+        == 0
+    )
+    c = json.loads((tmp_path / "c.json").read_text())
+    assert "playback_delay_ms" not in c and "sync" not in c
+    assert main([*base, "--fast", "--delay-ms", "200"]) == 2
+    assert "--delay-ms needs real-time pacing" in capsys.readouterr().err
+    assert main([*base, "--delay-ms", "off", "--play"]) == 2
+    assert "--play needs a playback delay" in capsys.readouterr().err
