@@ -12,9 +12,12 @@ stats JSON):
 - ``rtf``: engine compute time (features + model) / audio time.
 - ``step_ms``: compute per code window (translator, decoder, G_P, face), p50/p99/max.
 - ``latency_ms``: per frame, from the arrival of the last audio sample it depends on (the block
-  that completed its window) to the moment the engine hands the frame on, p50/p99/max. Add the
-  audio block and the MFCC lookahead (64 ms) for the time since the sound was made; the robot
-  sinks add the time to the bus write.
+  that completed its window) to the moment the engine hands the frame on, p50/p99/max. For the
+  microphone, "arrival" is the time that sample was at the ADC (PortAudio's
+  ``inputBufferAdcTime``), so the device's input buffering is inside this figure (the mic's own
+  ``input_latency_ms`` in ``audio`` says how much of it); for files and stdin it is the time the
+  block was handed out or read. Add the audio block and the MFCC lookahead (64 ms) for the time
+  since the sound was made; the robot sinks add the time to the bus write.
 - ``deadline_misses``: code windows handed on more than one window period (w_m / 30 s =
   133 ms) after the audio that completed them arrived: the engine did not keep up with real
   time there (a live stream would fall behind; under --fast it means one step took that long).
@@ -135,8 +138,9 @@ class EngineSource:
 
 def engine_source_from_args(args) -> EngineSource:
     """``speechact stream --audio ...``: open the model and the audio source (errors come here,
-    before any sink opens). Reads args.audio, fast, block_ms, stdin_format, model, speaker, seed,
-    temperature, expressiveness."""
+    before any sink opens; ``--audio mic:NAME|INDEX`` resolves the input device here, so a
+    missing or ambiguous microphone fails before anything moves). Reads args.audio, fast,
+    block_ms, stdin_format, model, speaker, seed, temperature, expressiveness."""
     from speechact.driver.audio import open_audio_source
 
     runner = open_runner(Path(args.model) if args.model else None, threads=getattr(args, "threads", 1) or 1)

@@ -132,6 +132,15 @@ def test_stream_audio_mic_end_to_end_through_portaudio(mic, tmp_path):
     assert st["frames"] in lengths, (st["frames"], lengths)
 
 
+def test_stream_with_a_microphone_that_is_not_there(pulse_audio_module):  # noqa: F811
+    cmd = [sys.executable, "-m", "speechact.driver.cli", "stream", "--audio", "mic:ReSpeaker", "--quiet"]
+    r = subprocess.run(cmd, env=pulse_audio_module.env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(lines) == 1, r.stderr
+    assert "mic 'ReSpeaker': no input device matches 'ReSpeaker'; input devices: 0: speechact_mic" in lines[0]
+
+
 def test_mic_source_blocks_are_timed_from_the_adc(mic):
     src = MicAudioSource(20.0, device="speechact_MIC")  # a name, any case
     got = []
