@@ -32,7 +32,8 @@ const state = {
   connected: false,
   frames: 0, // frames received
   rendered: 0, // frames drawn
-  index: -1,
+  index: -1, // the newest frame received
+  drawnIndex: -1, // the frame on screen
   t_s: 0,
   hello: null,
   closeReason: null,
@@ -53,6 +54,8 @@ const state = {
   hold: window.speechactHold === undefined ? null : window.speechactHold,
   bodyRect: () => projectBox(bodyBox()),
   robotRect: (name) => (robots[name] ? projectBox(new THREE.Box3().setFromObject(robots[name].group)) : null),
+  // world positions of the body's 55 bones as drawn (m), flat x, y, z
+  bonePositions: () => (body ? body.bones.flatMap((b) => b.getWorldPosition(new THREE.Vector3()).toArray()) : null),
   reframe: () => {
     userMoved = false;
     frameAll();
@@ -382,6 +385,7 @@ function projectBox(box) {
 
 function applyFrame(f) {
   poseBody(f);
+  state.drawnIndex = f.index;
   const root = body.bones[0].getWorldPosition(new THREE.Vector3());
   if (!followInit) {
     follow.set(root.x, 0, root.z);

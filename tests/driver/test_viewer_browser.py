@@ -72,6 +72,7 @@ def viewer():
     sink.announce = None
     sink.open()
     frames = [b[0] for b in MotionFileSource(TAKE1.with_suffix(".npz"), realtime=False).frames()]
+    sink.test_frames = {f.index: f for f in frames}
     stop = threading.Event()
 
     def engine():  # the take, looped at 30 fps, until the test is done
@@ -177,6 +178,7 @@ def test_body_mesh_and_robot_in_headless_chromium(viewer):
             view = page.locator("#view")
             first = view.screenshot(timeout=TIMEOUT_MS)
             rects = page.evaluate("({body: speechact.bodyRect(), robot: speechact.robotRect('arm')})")
+            drawn = page.evaluate("({index: speechact.drawnIndex, bones: speechact.bonePositions()})")
             n1 = page.evaluate("speechact.frames")
             page.evaluate("speechact.hold = null")
             # 20 frames later (2/3 s of the take) the gesture has moved the body, the robot its arm.
@@ -198,6 +200,13 @@ def test_body_mesh_and_robot_in_headless_chromium(viewer):
         finally:
             browser.close()
     print("viewer:", json.dumps({**info, **rects}))
+    # The page's skeleton is the stream's: its bones sit on the drawn frame's joints (poses are
+    # rounded to 1e-6 rad in JSON; 1e-6 rad over ~1 m of chain, 21 joints deep, is 2e-5 m).
+    frame = viewer.test_frames[drawn["index"]]
+    joints = viewer.skeleton.forward(frame.poses, frame.trans)[0]
+    err = float(np.abs(np.reshape(drawn["bones"], (55, 3)) - joints).max())
+    print("viewer: bones vs the stream's joints, max |error| m:", err)
+    assert err < 1e-4
     assert errors == [] and info["error"] is None and info["mesh"]
     assert viewer.stats()["rejected_token"] == 0
     assert status == "live"
