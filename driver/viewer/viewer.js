@@ -19,7 +19,7 @@ const wsUrl =
   window.location.host + "/ws" + (token ? "?token=" + encodeURIComponent(token) : "");
 
 // How far beside the body each robot stands (m, along the body's left = screen right).
-const ROBOT_SPACING_M = 0.9;
+const ROBOT_SPACING_M = 1.0;
 // Margins added around the joints to cover the mesh's surface when framing (m).
 const FRAME_MARGIN_M = 0.16;
 const FOLLOW = 0.08; // per frame: how quickly the view follows the body's horizontal motion
@@ -210,7 +210,7 @@ async function loadBody() {
     mouthFullJaw: meta.mouth_open_full_jaw_rad,
   };
   state.meshReady = true;
-  overlayEl.hidden = true;
+  overlayEl.textContent = "waiting for the stream";
   dirty = true;
 }
 
@@ -237,9 +237,11 @@ function poseBody(f) {
   }
   bones[0].position.copy(body.rootRest).add(new THREE.Vector3(f.trans[0], f.trans[1], f.trans[2]));
   const jaw = p[3 * body.jaw]; // X > 0 opens the mouth
-  state.jawRad = jaw;
-  state.jawMin = Math.min(state.jawMin, jaw);
-  state.jawMax = Math.max(state.jawMax, jaw);
+  if (!f.rest) {
+    state.jawRad = jaw;
+    state.jawMin = Math.min(state.jawMin, jaw);
+    state.jawMax = Math.max(state.jawMax, jaw);
+  }
   // The face stage's mouth openness (frames' "mouth_open", 0..1 of the speaker's range) opens
   // the jaw at least as far as it opens a robot's mouth servo: the model's jaw barely moves.
   let shown = jaw;
@@ -383,7 +385,19 @@ function projectBox(box) {
 
 // -- frames ------------------------------------------------------------------------------------
 
+// Before the stream's first frame the body stands in its rest pose, framed; the first frame of
+// the stream is framed afresh (it may stand elsewhere: trans).
+let provisional = false;
+function restFrame() {
+  return { index: -1, poses: new Array(165).fill(0), trans: [0, 0, 0], robots: null, rest: true };
+}
+
 function applyFrame(f) {
+  if (provisional && !f.rest) {
+    provisional = false;
+    followInit = false;
+    if (!userMoved) framed = false;
+  }
   poseBody(f);
   state.drawnIndex = f.index;
   const root = body.bones[0].getWorldPosition(new THREE.Vector3());
@@ -420,7 +434,13 @@ function tick() {
   requestAnimationFrame(tick);
   const holding = state.hold !== null && state.rendered >= state.hold;
   let fresh = false;
+  if (body && !latest && state.frames === 0 && !provisional && state.hello) {
+    provisional = true;
+    applyFrame(restFrame());
+    dirty = true;
+  }
   if (body && latest && !holding) {
+    overlayEl.hidden = true;
     const t0 = performance.now();
     applyFrame(latest);
     const ms = performance.now() - t0;
