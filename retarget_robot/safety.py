@@ -71,12 +71,18 @@ class JointLimits:
 
 
 def _v_stop(dist: np.ndarray, accel: np.ndarray, dt: float) -> np.ndarray:
-    """The fastest speed from which a joint still stops within ``dist`` under ``accel``, for a
-    discrete step of ``dt``: v such that v*dt/2 + v^2/(2a) = dist. Braking at ``accel`` from
-    exactly this speed lands exactly on the next tick's curve (the curve is closed under one
-    step), so a command kept under it can always stop in time."""
-    half = accel * dt / 2.0
-    return -half + np.sqrt(half * half + 2.0 * accel * np.maximum(dist, 0.0))
+    """The fastest speed from which a joint still stops within ``dist``, braking by ``accel * dt``
+    per control step: the largest v whose steps v, v - a dt, v - 2 a dt, ... (while > 0) cover at
+    most ``dist``. Exact for the discrete steps: from v = (m + f) a dt (m whole, 0 <= f < 1) they
+    cover a dt^2 (m + 1)(m / 2 + f). Braking by a dt from a speed on or under this curve lands on
+    or under it again one step later (the curve is closed under one step), so a command kept
+    under it always stops in time without exceeding ``accel``."""
+    u = accel * dt * dt
+    x = np.maximum(dist, 0.0) / u
+    m = np.floor((np.sqrt(1.0 + 8.0 * x) - 1.0) / 2.0)
+    m = np.where(m * (m + 1.0) / 2.0 > x, m - 1.0, m)  # rounding of the square root
+    f = np.clip(x / (m + 1.0) - m / 2.0, 0.0, 1.0)
+    return (m + f) * accel * dt
 
 
 class SafetyFilter:

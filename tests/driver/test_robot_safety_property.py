@@ -1,6 +1,6 @@
 """Property: for any frame sequence (NaN, inf, extreme poses), no command outside the limits or
-above the velocity limit reaches a bus: the sink's own frame -> target path, then the supervisor;
-and once end to end through the real driver into the pty mock."""
+above the velocity (or acceleration) limit reaches a bus: the sink's own frame -> target path,
+then the supervisor; and once end to end through the real driver into the pty mock."""
 
 from __future__ import annotations
 
@@ -73,6 +73,11 @@ def test_any_frames_give_commands_inside_limits_and_velocity(name, seq, present_
     assert (cmds >= lim.min_rad - 1e-12).all() and (cmds <= lim.max_rad + 1e-12).all()
     v = np.abs(np.diff(cmds, axis=0)) / dt
     assert (v <= lim.max_velocity_rad_s * (1 + 1e-9)).all()
+    # and the acceleration limit, from rest at the (clipped) present position
+    first = np.clip(lim.neutral_rad + present_shift, lim.min_rad, lim.max_rad)
+    vel = np.diff(np.vstack([first, first, cmds]), axis=0) / dt
+    acc = np.abs(np.diff(vel, axis=0)) / dt
+    assert (acc <= lim.max_acceleration_rad_s2 * (1 + 1e-9) + 4e-15 / dt**2).all(), acc.max(axis=0)
 
 
 def test_nan_and_extreme_frames_through_the_real_driver_never_reach_the_wire():
