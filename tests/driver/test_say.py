@@ -197,23 +197,31 @@ class _FakeTts:
 
 
 def test_speech_source_paces_lines_with_silence_between_and_a_lead_and_tail():
+    """A fake clock whose sleep also waits 1 ms of real time per block (so the reader thread
+    keeps up); the second line comes 0.3 s of real time after the first."""
     now = [0.0]
-    lines = iter(["one", "", "two"])
-    src = tts.SpeechSource(
-        _FakeTts(),
-        lines=lines,
-        block_ms=20,
-        clock=lambda: now[0],
-        sleep=lambda s: now.__setitem__(0, now[0] + s),
-    )
+
+    def sleep(s):
+        now[0] += s
+        time.sleep(0.001)
+
+    def lines():
+        yield "one"
+        yield ""
+        time.sleep(0.3)  # ~0.08 s of real time for "one" (1 s): then seconds of silence
+        yield "two"
+
+    src = tts.SpeechSource(_FakeTts(), lines=lines(), block_ms=20, clock=lambda: now[0], sleep=sleep)
     blocks = list(src.blocks())
     x = np.concatenate([b for b, _ in blocks])
     arrivals = np.array([a for _, a in blocks])
     ends = np.cumsum([b.shape[0] for b, _ in blocks]) / 16000
     assert np.allclose(arrivals, ends)  # paced: each block leaves when its last sample is heard
     assert src.lines_spoken == 2 and [ln["text"] for ln in src.lines] == ["one", "two"]
-    lead = int(tts.LEAD_SILENCE_S * 16000)
-    assert np.all(x[:lead] == 0) and np.abs(x[lead : lead + 16000]).max() > 0.05
-    assert x.shape[0] >= lead + 32000 + int(tts.TAIL_SILENCE_S * 16000)
-    assert np.all(x[-int(tts.TAIL_SILENCE_S * 16000) :] == 0)
+    one, two = src.lines
+    assert one["start_s"] >= tts.LEAD_SILENCE_S and two["start_s"] - one["end_s"] > 0.3
+    i0, i1, i2 = (int(round(v * 16000)) for v in (one["start_s"], one["end_s"], two["start_s"]))
+    assert np.all(x[:i0] == 0) and np.abs(x[i0:i1]).max() > 0.05 and np.all(x[i1:i2] == 0)
+    tail = int(tts.TAIL_SILENCE_S * 16000)
+    assert x.shape[0] == int(round(two["end_s"] * 16000)) + tail and np.all(x[-tail:] == 0)
     src.close()
