@@ -28,9 +28,14 @@ Rows (``"runner"``):
   engine takes it and once paced in real time as a microphone delivers it (block i handed over
   at t0 + (i + 1) x block, the thread sleeping in between, as in ``speechact demo``). Between
   blocks the CPU's caches go cold, so paced work costs more than the same work unpaced.
-  ``stage_ms_per_window``: mean compute per code window of each stage (features, vad,
-  translator, decoder, gp, face, shaping = the idle stage incl. the frame levels) and
-  ``engine_other`` (the rest of ``push``: buffering, frames); ``rtf``: push compute / audio.
+  ``stage_cpu_ms_per_window``: mean CPU time per code window of each stage (features, vad,
+  translator, decoder, gp, face, shaping = the idle stage incl. the frame levels, face_live =
+  visemes, blinks, gaze) and ``engine_other`` (the rest of ``push``: buffering, frames);
+  ``stage_rtf`` the same over the window's audio time; ``rtf``: push compute / audio
+  (wall clock, as ``speechact stream`` reports it), ``cpu_rtf``: the same in this thread's CPU
+  time (not inflated by other processes on a busy machine). ``analysis``: ``batched`` is the
+  engine (audio analyses once per code window), ``per_block`` the baseline before issue #11's
+  batching (every block analysed as it arrives; --no-paced-baseline skips it).
   Window, lookahead and block sizes come from the model's metadata (``model.json``).
 
 ``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
@@ -46,6 +51,7 @@ fewer RetNet layers); each row names the translator (audio encoder, onset, layer
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import platform
@@ -200,11 +206,23 @@ def bench_onnx(model_dir: Path, speech, args, name: str) -> dict:
     }
 
 
+class PerBlockAnalysis(MotionEngine):
+    """Baseline: the engine before issue #11's batching, whose audio analyses (MFCC, VAD, levels,
+    face audio) ran on every block, not once per code window (the same frames)."""
+
+    def push(self, samples, arrival_s=None):
+        out = super().push(samples, arrival_s)
+        if self._pending_len:  # between windows: analyse this block now (it completes no window)
+            assert not self._consume(self._analyse_pending(), 0.0, None)
+        return out
+
+
 def stream_paced(engine: MotionEngine, audio: LoopedAudio, seconds: float, paced: bool) -> dict:
-    """Push ``seconds`` of audio, paced in real time or not; per-push compute and frame latency."""
+    """Push ``seconds`` of audio, paced in real time or not; per-push compute (wall and this
+    thread's CPU time, which a busy machine's other processes do not inflate) and latency."""
     block_s = audio.block / SAMPLE_RATE_HZ
     blocks = int(seconds * SAMPLE_RATE_HZ) // audio.block
-    push_s, latency_s, late = np.empty(blocks), [], 0
+    push_s, cpu_s, latency_s, late = np.empty(blocks), np.empty(blocks), [], 0
     stepped = np.zeros(blocks, bool)
     t0 = time.monotonic()
     for i in range(blocks):
@@ -216,15 +234,16 @@ def stream_paced(engine: MotionEngine, audio: LoopedAudio, seconds: float, paced
             else:
                 late += 1
         arrival = time.monotonic()
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         out = engine.push(x, arrival_s=arrival)
-        push_s[i] = time.perf_counter() - t1
+        push_s[i], cpu_s[i] = time.perf_counter() - t1, time.thread_time() - c1
         if out:
             done = time.monotonic()
             latency_s.extend(done - f.origin_s for f in out)
             stepped[i] = True
     return {
         "push_s": push_s,
+        "cpu_s": cpu_s,
         "stepped": stepped,
         "latency_s": np.asarray(latency_s),
         "audio_s": blocks * block_s,
@@ -238,27 +257,32 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
     meta = runner.meta
     window_ms = 1e3 * meta.w_m / layout.MOTION_FPS
     rows = []
+    engines = {"batched": MotionEngine, "per_block": PerBlockAnalysis}
     for block_ms in args.paced_block_ms:
         block = round(block_ms * SAMPLE_RATE_HZ / 1000)
-        for paced in (False, True):
-            warm = MotionEngine(runner)  # first session runs are slow: warm up on a throw-away engine
+        for paced, (analysis, cls) in itertools.product((False, True), engines.items()):
+            if analysis == "per_block" and not args.paced_baseline:
+                continue
+            warm = cls(runner)  # first session runs are slow: warm up on a throw-away engine
             stream_paced(warm, LoopedAudio(speech, block), 2.0, paced=False)
-            engine = MotionEngine(runner)
+            engine = cls(runner, timer=time.thread_time)  # stages in CPU time: robust to load
             run = stream_paced(engine, LoopedAudio(speech, block), args.paced_s, paced=paced)
             windows = len(engine.window_s.values)
             totals = {k: float(sum(v.values)) for k, v in engine.stage_s.items()}
-            push_total = float(run["push_s"].sum())
+            push_total, cpu_total = float(run["push_s"].sum()), float(run["cpu_s"].sum())
             per_window = {k: 1e3 * v / max(1, windows) for k, v in totals.items()}
-            per_window["engine_other"] = 1e3 * (push_total - sum(totals.values())) / max(1, windows)
+            per_window["engine_other"] = 1e3 * (cpu_total - sum(totals.values())) / max(1, windows)
             rows.append(
                 {
                     "runner": "paced" if paced else "unpaced",
+                    "analysis": analysis,  # batched per window (the engine) or per block (before)
                     "threads": args.threads,
                     "block_ms": 1e3 * block / SAMPLE_RATE_HZ,
                     "audio_s": run["audio_s"],
                     "windows": windows,
                     "rtf": push_total / run["audio_s"],
-                    "stage_ms_per_window": per_window,
+                    "cpu_rtf": float(run["cpu_s"].sum()) / run["audio_s"],
+                    "stage_cpu_ms_per_window": per_window,
                     "stage_rtf": {k: v / window_ms for k, v in per_window.items()},
                     "push_ms": pct(run["push_s"]),
                     # pushes that completed a window (the model ran) and the others (buffering)
@@ -373,6 +397,12 @@ def main() -> None:
     p.add_argument("--paced-s", type=float, default=30.0, help="audio per paced / unpaced row (default 30)")
     p.add_argument(
         "--paced-block-ms", type=float, nargs="+", default=[20.0, 10.0], help="block sizes of the paced rows"
+    )
+    p.add_argument(
+        "--no-paced-baseline",
+        dest="paced_baseline",
+        action="store_false",
+        help="skip the per-block analysis baseline rows",
     )
     p.add_argument("--work-dir", help="keep the random checkpoints and exports here")
     p.add_argument("--no-progress", action="store_true")

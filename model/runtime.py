@@ -71,11 +71,11 @@ from speechact.model.features import (
     SAMPLE_RATE_HZ,
     MfccConfig,
     MfccStream,
+    frame_last_sample,
     lookahead_samples,
     mfcc_frames,
     num_frames,
 )
-from speechact.model.features import frames_complete as features_frames_complete
 from speechact.model.frame import MotionFrame
 from speechact.model.idle import (
     LEVEL_FLOOR_DB,
@@ -763,6 +763,9 @@ class MotionEngine:
     temperature: 0 = argmax decoding; > 0 samples from softmax(logits / temperature), over the
     ``top_k`` largest logits when given; ``seed`` seeds the sampler (PCG64).
     clock: the monotonic clock used for ``origin_s`` when ``push`` gets no ``arrival_s``.
+    timer: the clock of the per-stage compute times (``stage_s``, ``window_s``, ``stats()``);
+    ``time.perf_counter`` (wall) by default, ``time.thread_time`` to leave out the time other
+    processes take from this thread on a busy machine (benchmarks/engine_bench.py).
 
     vad: True = Silero VAD (``speechact.model.vad``) on the same samples, or a ``VadBackend``;
     each frame then carries ``speech_prob``. False: no detector (``speech_prob`` None, no idle).
@@ -787,6 +790,7 @@ class MotionEngine:
         seed: int = 0,
         clock: Callable[[], float] = time.monotonic,
         *,
+        timer: Callable[[], float] = time.perf_counter,
         vad=True,
         idle=True,
         expressiveness: float = 1.0,
@@ -798,6 +802,7 @@ class MotionEngine:
         self.temperature, self.top_k = _check_decoding(meta, temperature, top_k)
         self.seed = int(seed)
         self._clock = clock
+        self._timer = timer
         self._mfcc = MfccStream(meta.features)
         w_m, f = meta.w_m, meta.features.num_features  # num_features: + the onset channel (T1a)
         self._window = np.zeros((w_m, f), np.float32)  # MFCC frames of the window being filled
@@ -833,6 +838,7 @@ class MotionEngine:
         self._pending_len = 0  # of them, not yet analysed (at the end of the stream so far)
         self._shaping_feed_s = self._face_feed_s = 0.0  # audio analysis time, per-window stages
         self._filled = 0  # MFCC frames in self._window
+        self._window_due = self._next_window_due()
         self._windows = 0  # windows decoded
         self._ahead: list[np.ndarray] = []  # lookahead: feature windows not yet decoded (T1a)
         # sampling starts from a seeded random code (as the authors sample), argmax from BOS
@@ -857,34 +863,41 @@ class MotionEngine:
     def push(self, samples: np.ndarray, arrival_s: float | None = None) -> list[MotionFrame]:
         """Feed 16 kHz mono float32 samples; return the frames completed by them (maybe none).
 
-        The samples are checked and kept; the analysis (MFCC, VAD, levels, the face's audio)
-        runs when they complete a code window, on all the samples kept so far at once: the same
+        The samples are kept (copied); the analyses (MFCC, VAD, levels, the face's audio) run
+        when they complete a code window, on all the samples kept so far at once: the same
         samples in the same order as block by block, so the same values (each analysis is
         chunking-invariant), in one pass with warm caches instead of one cold pass per block.
+        Between windows a push is a copy and a comparison. A NaN/inf sample is reported
+        (``InputError`` naming the stream sample) by the push that completes its window.
         """
         if self._finished:
             raise RuntimeError("MotionEngine.push after flush(): call reset() to start a new stream")
         origin = self._clock() if arrival_s is None else float(arrival_s)
-        x = np.asarray(samples, np.float32)
+        x = samples if isinstance(samples, np.ndarray) else np.asarray(samples, np.float32)
         if x.ndim != 1:
             raise ValueError(f"MfccStream.push expects 1-D mono samples, got shape {x.shape}")
-        if x.size and not np.isfinite(x).all():
-            i = int(np.flatnonzero(~np.isfinite(x))[0])
-            raise InputError(f"audio has a NaN/inf sample at stream sample {self._received + i}")
-        n = self._pending_len + x.shape[0]
+        k = x.shape[0]
+        n = self._pending_len + k
         if n > self._pending.shape[0]:
             grown = np.zeros(max(2 * self._pending.shape[0], n), np.float32)
             grown[: self._pending_len] = self._pending[: self._pending_len]
             self._pending = grown
-        self._pending[self._pending_len : n] = x  # a copy: the caller may reuse its buffer
+        self._pending[self._pending_len : n] = x  # a float32 copy: the caller may reuse its buffer
         self._pending_len = n
-        self._received += x.shape[0]
-        # MFCC frames complete now (integer arithmetic, as MfccStream counts them); the VAD's
-        # are never fewer (its lag). Until they fill the window, nothing else is computed.
-        ready = features_frames_complete(self._received, self.meta.features)
-        if ready < self._mfcc.frames_emitted + self.meta.w_m - self._filled:
+        self._received += k
+        # The VAD's frames are never fewer than the MFCC's (its lag), so the window is complete
+        # when its last MFCC frame is: until then nothing else is computed.
+        if self._received < self._window_due:
             return []
-        return self._consume(self._analyse_pending(), origin, limit=None)
+        out = self._consume(self._analyse_pending(), origin, limit=None)
+        self._window_due = self._next_window_due()
+        return out
+
+    def _next_window_due(self) -> int:
+        """Samples in all after which the window being filled has its last MFCC frame
+        (``features.frames_complete`` reaches it: frame n is complete at c_n + lookahead)."""
+        last = self._mfcc.frames_emitted + self.meta.w_m - self._filled - 1
+        return frame_last_sample(last, self.meta.features) + 1
 
     def _analyse_pending(self, end: bool = False) -> np.ndarray:
         """Run the audio analyses on the kept samples; the MFCC frames that became complete.
@@ -892,24 +905,24 @@ class MotionEngine:
         times = self.stage_s
         x = self._pending[: self._pending_len]
         self._pending_len = 0
-        t0 = time.perf_counter()
+        t0 = self._timer()
         feats = self._mfcc.push(x)  # (k, F)
-        t1 = time.perf_counter()
+        t1 = self._timer()
         times["features"].add(t1 - t0)
         if self._vad is not None:
             self._probs.extend(self._vad.feed(x))  # never fewer frames than the MFCC (the lag)
             if end:
                 self._probs.extend(self._vad.flush())  # frames up to num_frames(samples)
-            t2 = time.perf_counter()
+            t2 = self._timer()
             times["vad"].add(t2 - t1)
             t1 = t2
         if self._shaper is not None:
             self._levels.extend(self._level_stream.feed(x))  # complete at each frame's end
-            t2 = time.perf_counter()
+            t2 = self._timer()
             self._shaping_feed_s += t2 - t1
             t1 = t2
         self._face_live.feed(x)
-        self._face_feed_s += time.perf_counter() - t1
+        self._face_feed_s += self._timer() - t1
         return feats
 
     def flush(self, arrival_s: float | None = None) -> list[MotionFrame]:
@@ -920,13 +933,13 @@ class MotionEngine:
         origin = self._clock() if arrival_s is None else float(arrival_s)
         total = num_frames(self._received)
         feats = [self._analyse_pending(end=True)]
-        t0 = time.perf_counter()
+        t0 = self._timer()
         n, d = self._received, self.meta.lookahead_windows  # + d windows of silence
         pad = padding_samples(n, self.meta.w_m, self.meta.features, extra_windows=d)
         if pad:
             feats.append(self._mfcc.push(np.zeros(pad, np.float32)))
         feats.append(self._mfcc.flush())
-        self.stage_s["features"].add(time.perf_counter() - t0)
+        self.stage_s["features"].add(self._timer() - t0)
         self._finished = True
         return self._consume(np.concatenate(feats), origin, limit=total)
 
@@ -947,7 +960,7 @@ class MotionEngine:
     def _step(self, origin: float, limit: int | None) -> list[MotionFrame]:
         """One code window: translator -> code -> decoder -> G_P; face; frames."""
         meta, r, times = self.meta, self.runner, self.stage_s
-        t0 = time.perf_counter()
+        t0 = self._timer()
         audio = self._window
         if meta.lookahead_windows:  # lookahead d (T1a, issue 16.5): code n sees audio window n + d
             self._ahead.append(self._window.copy())
@@ -958,13 +971,13 @@ class MotionEngine:
         cos, sin = rotary_cos_sin(self._windows, meta.head_dim, meta.rotary_base)
         logits, self._state = r.translator_step(audio, self.speaker, self._prev, self._state, cos, sin)
         code = sample_code(logits, self.temperature, self.top_k, self._rng)
-        t1 = time.perf_counter()
+        t1 = self._timer()
         points, self._dec_cache = r.decode(np.array([code], np.int64), self._dec_cache)
-        t2 = time.perf_counter()
+        t2 = self._timer()
         poses, trans = r.points_to_smplx(points)
-        t3 = time.perf_counter()
+        t3 = self._timer()
         jaw, expressions, self._face_cache = r.face(self._window, self.speaker, self._face_cache)
-        t4 = time.perf_counter()
+        t4 = self._timer()
         times["translator"].add(t1 - t0)
         times["decoder"].add(t2 - t1)
         times["gp"].add(t3 - t2)
@@ -981,13 +994,13 @@ class MotionEngine:
             del self._probs[: min(meta.w_m, len(self._probs))]
         out_poses, out_trans = self._poses, np.asarray(trans, np.float32)
         if self._shaper is not None:
-            t5 = time.perf_counter()
+            t5 = self._timer()
             levels = np.full(meta.w_m, LEVEL_FLOOR_DB)  # past the audio: silence
             k = min(meta.w_m, len(self._levels))
             levels[:k] = self._levels[:k]
             del self._levels[:k]
             out_poses, out_trans, _ = self._shaper.process(self._poses, out_trans, probs, levels)
-            times["shaping"].add(time.perf_counter() - t5 + self._shaping_feed_s)
+            times["shaping"].add(self._timer() - t5 + self._shaping_feed_s)
             self._shaping_feed_s = 0.0
         frames = []
         for j in range(meta.w_m):
@@ -1009,9 +1022,9 @@ class MotionEngine:
                 )
             )
             self._frames_out += 1
-        t6 = time.perf_counter()
+        t6 = self._timer()
         frames = self._face_live.apply(frames)
-        times["face_live"].add(time.perf_counter() - t6 + self._face_feed_s)
+        times["face_live"].add(self._timer() - t6 + self._face_feed_s)
         self._face_feed_s = 0.0
         return frames
 

@@ -571,3 +571,19 @@ def test_causal_features_model_streams_exactly_with_the_vad(causal, torch_runner
         need = 4 * (index // 4 + 1)
         first = next(i for i in range(0, x.shape[0], 320) if frames_complete(i + 320, cfg) >= need)
         assert origin == float(first), f"frame {index}"
+
+
+def test_a_nan_is_reported_by_the_push_that_completes_its_window(onnx_runner):
+    engine = MotionEngine(onnx_runner)
+    x = np.zeros(320, np.float32)
+    assert engine.push(x) == []  # 20 ms: no window yet
+    bad = x.copy()
+    bad[17] = np.inf
+    assert engine.push(bad) == []  # kept, not analysed yet
+    with pytest.raises(InputError, match="NaN/inf sample at stream sample 337"):
+        for _ in range(20):  # a window (133 ms + the MFCC lookahead) completes within 400 ms
+            engine.push(x)
+    engine.reset()
+    with pytest.raises(InputError, match="NaN/inf sample at stream sample 0"):
+        engine.push(np.full(8000, np.nan, np.float32))
+        engine.flush()
