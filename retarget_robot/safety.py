@@ -70,6 +70,11 @@ class JointLimits:
         return (q >= self.min_rad - eps) & (q <= self.max_rad + eps)
 
 
+def _clip(x, lo, hi):
+    """np.clip without its per-call overhead (a few microseconds, 10 calls a tick)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 def _v_stop(dist: np.ndarray, accel: np.ndarray, dt: float) -> np.ndarray:
     """The fastest speed from which a joint still stops within ``dist``, braking by ``accel * dt``
     per control step: the largest v whose steps v, v - a dt, v - 2 a dt, ... (while > 0) cover at
@@ -81,7 +86,7 @@ def _v_stop(dist: np.ndarray, accel: np.ndarray, dt: float) -> np.ndarray:
     x = np.maximum(dist, 0.0) / u
     m = np.floor((np.sqrt(1.0 + 8.0 * x) - 1.0) / 2.0)
     m = np.where(m * (m + 1.0) / 2.0 > x, m - 1.0, m)  # rounding of the square root
-    f = np.clip(x / (m + 1.0) - m / 2.0, 0.0, 1.0)
+    f = _clip(x / (m + 1.0) - m / 2.0, 0.0, 1.0)
     return (m + f) * accel * dt
 
 
@@ -125,6 +130,7 @@ class SafetyFilter:
         self.held = np.zeros(n, dtype=bool)  # last step: target was not finite
         self.cause = np.zeros(n, dtype=np.int8)
         self.hard_cause = np.zeros(n, dtype=np.int8)
+        self._a_hard2 = np.concatenate([limits.max_acceleration_rad_s2] * 2)
 
     def reset(self, q_rad: np.ndarray, joints: np.ndarray | None = None) -> None:
         """Start from ``q_rad`` (e.g. present positions), at rest. ``joints``: only these indices."""
@@ -150,12 +156,13 @@ class SafetyFilter:
         at this tick; non-finite entries count as 0.
         """
         lim, dt = self.limits, self.dt_s
+        lo, hi = lim.min_rad, lim.max_rad
         t = np.array(target_rad, dtype=np.float64)
         bad = ~np.isfinite(t)
         t[bad] = self.last_safe[bad]
         self.last_safe[~bad] = t[~bad]
         requested = t.copy()
-        t = np.clip(t, lim.min_rad, lim.max_rad)
+        t = _clip(t, lo, hi)
         outside = t != requested
         v_hard, a_hard = lim.max_velocity_rad_s, lim.max_acceleration_rad_s2
         vmax = v_hard * speed_scale
@@ -164,39 +171,43 @@ class SafetyFilter:
             vt = np.zeros_like(t)
         else:
             vt = np.array(target_velocity, dtype=np.float64)
-            vt = np.clip(np.where(np.isfinite(vt) & ~bad, vt, 0.0), -vmax, vmax)
+            vt[bad | ~np.isfinite(vt)] = 0.0
+            vt = _clip(vt, -vmax, vmax)
             # a target held at a limit does not move on past it
-            vt[((t >= lim.max_rad) & (vt > 0)) | ((t <= lim.min_rad) & (vt < 0))] = 0.0
+            vt[((t >= hi) & (vt > 0)) | ((t <= lo) & (vt < 0))] = 0.0
         a_rel = amax
         if target_acceleration is not None:
-            at = np.array(target_acceleration, dtype=np.float64)
-            at = np.where(np.isfinite(at) & ~bad, np.abs(at), 0.0)
+            at = np.abs(np.array(target_acceleration, dtype=np.float64))
+            at[bad | ~np.isfinite(at)] = 0.0
             # what is left to close the gap while also following the target's own acceleration
-            a_rel = np.clip(amax - at, 0.25 * amax, amax)
+            a_rel = _clip(amax - at, 0.25 * amax, amax)
         # The gap to close beyond moving with the target this step, braked so that the command
         # meets the target at the target's velocity (relative braking curve).
-        gap = t - self.q - vt * dt
+        q, v = self.q, self.v
+        gap = t - q - vt * dt
         dist = np.abs(gap)
         v_des = vt + np.sign(gap) * np.minimum(dist / dt, _v_stop(dist, a_rel, dt))
-        v1 = np.clip(v_des, self.v - amax * dt, self.v + amax * dt)
-        v2 = np.clip(v1, -vmax, vmax)
+        v1 = _clip(v_des, v - amax * dt, v + amax * dt)
+        v2 = _clip(v1, -vmax, vmax)
         # slowing down to a scaled speed never brakes harder than the real limit
-        v3 = np.clip(v2, self.v - a_hard * dt, self.v + a_hard * dt)
-        # never so fast that the joint could not stop at a position limit
-        down, up = _v_stop(self.q - lim.min_rad, a_hard, dt), _v_stop(lim.max_rad - self.q, a_hard, dt)
-        v4 = np.clip(v3, -down, up)
-        q_new = np.clip(self.q + v4 * dt, lim.min_rad, lim.max_rad)
-        self.v = (q_new - self.q) / dt
+        v3 = _clip(v2, v - a_hard * dt, v + a_hard * dt)
+        # never so fast that the joint could not stop at a position limit (both sides at once)
+        n = len(q)
+        room = _v_stop(np.concatenate([q - lo, hi - q]), self._a_hard2, dt)
+        v4 = _clip(v3, -room[:n], room[n:])
+        q_new = _clip(q + v4 * dt, lo, hi)
+        self.v = (q_new - q) / dt
         self.q = q_new
         self.changed = np.abs(q_new - requested) > CHANGED_TOL_RAD
         self.held = bad
-        pos = outside | (v4 != v3)
-        vel = v2 != v1
-        why = np.where(pos, CAUSE_POSITION, np.where(vel, CAUSE_VELOCITY, CAUSE_ACCELERATION))
+        braked = v4 != v3
+        why = np.where(
+            outside | braked, CAUSE_POSITION, np.where(v2 != v1, CAUSE_VELOCITY, CAUSE_ACCELERATION)
+        )
         self.cause = np.where(self.changed, why, 0).astype(np.int8)
-        self.hard_cause = np.where(
-            v4 != v3, CAUSE_POSITION, np.where(v3 != v2, CAUSE_ACCELERATION, 0)
-        ).astype(np.int8)
+        self.hard_cause = np.where(braked, CAUSE_POSITION, np.where(v3 != v2, CAUSE_ACCELERATION, 0)).astype(
+            np.int8
+        )
         return q_new.copy()
 
 
@@ -247,9 +258,11 @@ class Timeline:
         self.last_arrival_s: float | None = None
         self.late_frames = 0
         self.starved_ticks = 0
+        self._curve: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def clear(self) -> None:
         self.frames.clear()
+        self._curve = None
         self._late.clear()
         self.offset_s = None
         self.due_offset_s = None
@@ -261,6 +274,7 @@ class Timeline:
         if self.frames:
             self.period_s = min(max(t_s - self.frames[-1][0], 1e-3), 1.0)
         self.frames.append((float(t_s), np.asarray(q, dtype=np.float64)))
+        self._curve = None
         self.last_arrival_s = arrival_s
         if due_s is not None and np.isfinite(due_s):
             self.due_offset_s = float(due_s) - float(t_s)
@@ -292,33 +306,51 @@ class Timeline:
         frames = self.frames
         while len(frames) >= 3 and frames[2][0] <= tau_keep:
             frames.popleft()
+            self._curve = None
 
-    def _tangent(self, i: int) -> np.ndarray:
-        """Central-difference tangent at frame i (one-sided at the ends; finite where possible)."""
-        f = self.frames
-        back = (f[i][1] - f[i - 1][1]) / (f[i][0] - f[i - 1][0]) if i > 0 else None
-        fwd = (f[i + 1][1] - f[i][1]) / (f[i + 1][0] - f[i][0]) if i + 1 < len(f) else None
-        if back is None or fwd is None:
-            return fwd if back is None else back
-        m = (f[i + 1][1] - f[i - 1][1]) / (f[i + 1][0] - f[i - 1][0])
-        return np.where(np.isfinite(m), m, np.where(np.isfinite(fwd), fwd, back))
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(times (F,), targets (F, n), tangents (F, n)), rebuilt only when the frames change.
+
+        Tangents: central differences (one-sided at the ends; where the central one is not
+        finite, a finite one-sided one)."""
+        if self._curve is None:
+            t = np.array([f[0] for f in self.frames])
+            p = np.array([f[1] for f in self.frames])
+            with np.errstate(invalid="ignore", over="ignore"):
+                if len(t) == 1:
+                    m = np.zeros_like(p)
+                else:
+                    sec = (p[1:] - p[:-1]) / (t[1:] - t[:-1])[:, None]  # (F-1, n)
+                    m = np.empty_like(p)
+                    m[0], m[-1] = sec[0], sec[-1]
+                    if len(t) > 2:
+                        central = (p[2:] - p[:-2]) / (t[2:] - t[:-2])[:, None]
+                        one_sided = np.where(np.isfinite(sec[1:]), sec[1:], sec[:-1])
+                        m[1:-1] = np.where(np.isfinite(central), central, one_sided)
+            self._curve = (t, p, m)
+        return self._curve
+
+    def _at_many(self, taus: np.ndarray) -> tuple[np.ndarray, bool]:
+        """(targets at each tau (k, n), True when taus[0] is past the last frame in: held)."""
+        t, p, m = self._arrays()
+        held = bool(taus[0] > t[-1])
+        if len(t) == 1:
+            return np.repeat(p[:1], len(taus), axis=0), held
+        i = np.minimum(np.maximum(np.searchsorted(t, taus, side="right") - 1, 0), len(t) - 2)
+        x = np.minimum(np.maximum(taus, t[0]), t[-1])[:, None]  # hold outside what has arrived
+        t0, t1 = t[i][:, None], t[i + 1][:, None]
+        p0, p1, m0, m1 = p[i], p[i + 1], m[i], m[i + 1]
+        if not (np.isfinite(m0).all() and np.isfinite(m1).all()):
+            sec = (p1 - p0) / (t1 - t0)
+            m0 = np.where(np.isfinite(m0), m0, sec)
+            m1 = np.where(np.isfinite(m1), m1, sec)
+        # at a frame's own time the curve is exactly that frame's value (s = 0 or 1)
+        return _hermite(t0, p0, m0, t1, p1, m1, x), held
 
     def _at(self, tau: float) -> tuple[np.ndarray, bool]:
         """(target at tau, True when tau is past the last frame that has arrived: held)."""
-        f = self.frames
-        if tau <= f[0][0]:
-            return f[0][1].copy(), False
-        if tau >= f[-1][0]:
-            return f[-1][1].copy(), tau > f[-1][0]
-        i = 0
-        while f[i + 1][0] <= tau:
-            i += 1
-        (t0, p0), (t1, p1) = f[i], f[i + 1]
-        m0, m1 = self._tangent(i), self._tangent(i + 1)
-        secant = (p1 - p0) / (t1 - t0)
-        m0 = np.where(np.isfinite(m0), m0, secant)
-        m1 = np.where(np.isfinite(m1), m1, secant)
-        return _hermite(t0, p0, m0, t1, p1, m1, tau), False
+        q, held = self._at_many(np.array([tau]))
+        return q[0], held
 
     def sample(self, now_s: float) -> tuple[float, np.ndarray] | None:
         """(stream time, target) to command at ``now_s``; None before the first frame."""
@@ -336,14 +368,13 @@ class Timeline:
         h = dt_s or 0.0
         self._drop_played(tau - 2.0 * h)
         with np.errstate(invalid="ignore", over="ignore"):  # inf targets become NaN: held downstream
-            q, held = self._at(tau)
+            qs, held = self._at_many(np.array([tau, tau - h, tau - 2.0 * h]))
             if held:
                 self.starved_ticks += 1
+            q, q1, q2 = qs
             if not h:
                 z = np.zeros(self.n)
                 return tau, q, z, z
-            q1, _ = self._at(tau - h)
-            q2, _ = self._at(tau - 2.0 * h)
             v = (q - q1) / h
             a = (q - 2.0 * q1 + q2) / (h * h)
         return tau, q, v, a

@@ -10,7 +10,9 @@ servo holds where it is) and starts a thread that, every period:
 shutdown (ease to neutral) and ``join()`` waits for it; the thread then disables torque and
 closes the bus, in ``finally``, whatever ended the loop (done, a fatal bus error, an exception).
 The limit check at the write point is independent of the filter: ``limit_violations`` counts
-commands outside the joint limits that reached the bus (the filter makes it 0).
+commands outside the joint limits that reached the bus, ``velocity_violations`` and
+``acceleration_violations`` steps above the velocity and acceleration limits (the filter makes
+all three 0; joints restarted from their own position after a fault are not counted that tick).
 
 Shutdown never waits on replies that stopped: once the ease has begun, ``bus.poll`` (probing
 silent servos, reconnecting) is no longer called and only servos that still answer are read, so
@@ -72,6 +74,8 @@ class BusController:
         self.writes = 0
         self.limit_violations = 0
         self.velocity_violations = 0
+        self.acceleration_violations = 0
+        self._last_v: np.ndarray | None = None
         self.deadline_misses = 0
         self.dropped_targets = 0
         self._first_write_s: float | None = None
@@ -182,6 +186,14 @@ class BusController:
                     )
                     fast[resynced] = False  # restarted from the servo's own position on purpose
                     self.velocity_violations += int(fast.sum())
+                    v = (cmd - self._last_cmd) / self.period_s
+                    if self._last_v is not None:
+                        amax = self.limits.max_acceleration_rad_s2
+                        jerky = np.abs(v - self._last_v) > amax * self.period_s * (1 + 1e-6) + 1e-9
+                        jerky[resynced] = False
+                        self.acceleration_violations += int(jerky.sum())
+                    v[resynced] = 0.0  # the filter restarts them at rest
+                    self._last_v = v
                 bus.write_positions(dict(zip(self.names, cmd.tolist())))
                 w = self._clock()
                 if bus.connected:  # a write to a lost port reached nothing
@@ -347,6 +359,7 @@ class BusController:
             "nan_held": sup.nan_held,
             "limit_violations": self.limit_violations,
             "velocity_violations": self.velocity_violations,
+            "acceleration_violations": self.acceleration_violations,
             "resyncs": self.resyncs,
             "watchdog_trips": sup.watchdog_trips,
             "shutdown_timed_out": sup.shutdown_timed_out,

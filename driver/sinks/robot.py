@@ -519,6 +519,8 @@ class RobotSink:
             "frames_in": self.frames_in,
             "frames_dropped": self.frames_dropped,
             "nonfinite_targets": self.nonfinite_targets,
+            "velocity_violations": sum(s["velocity_violations"] for s in per.values()),
+            "acceleration_violations": sum(s["acceleration_violations"] for s in per.values()),
             "late_frames": sum(s["late_frames"] for s in per.values()),
             "starved_ticks": sum(s["starved_ticks"] for s in per.values()),
             "retarget_ms": _pct_ms(retarget_s),
