@@ -1,7 +1,7 @@
 """End-to-end latency: from a sound to the robot bus write that plays it, window included.
 
-The way a user sees it: speech (the bundled demo clip, paced in real time as a microphone
-delivers it) -> the engine -> the example Dynamixel upper body on the protocol-level mock bus
+The way a user sees it: speech (the bundled demo clip repeated to --seconds, paced in real time
+as a microphone delivers it) -> the engine -> the example Dynamixel upper body on the protocol-level mock bus
 (the real dynamixel-sdk code over a pseudo-terminal), exactly as ``speechact stream --robot ...
 --bus mock`` runs it. For every frame, the sound time is the wall time of the frame's audio
 start (its audio time on the stream's audio clock, ``speechact.driver.sync.AudioClock``: the
@@ -52,10 +52,27 @@ class SoundTimed:
         return getattr(self.sink, name)
 
 
-def run_row(name: str, *, seconds: float, block_ms: float, delay_ms: str, model: str | None) -> dict:
+def looped_speech(seconds: float, out_dir: Path) -> Path:
+    """The bundled demo clip (public domain) repeated to ``seconds``, as a 16 kHz WAV."""
+    import numpy as np
+    import soundfile as sf
+
+    from speechact.driver.audio import load_audio_16k
+    from speechact.driver.commands.demo import bundled_speech
+
+    x = load_audio_16k(bundled_speech())
+    reps = int(np.ceil(seconds * 16000 / x.shape[0])) + 1
+    path = out_dir / "speech.wav"
+    sf.write(str(path), np.tile(x, reps), 16000, subtype="FLOAT")
+    return path
+
+
+def run_row(
+    name: str, *, seconds: float, block_ms: float, delay_ms: str, model: str | None, speech: Path
+) -> dict:
     from speechact.driver import sync
     from speechact.driver.audio import FileAudioSource
-    from speechact.driver.commands.demo import bundled_robot, bundled_speech
+    from speechact.driver.commands.demo import bundled_robot
     from speechact.driver.engine_source import EngineSource
     from speechact.driver.sinks.robot import make_robot_sink
     from speechact.driver.stream import run_stream
@@ -63,7 +80,7 @@ def run_row(name: str, *, seconds: float, block_ms: float, delay_ms: str, model:
 
     runner = open_runner(Path(model) if model else None, threads=1)
     engine = MotionEngine(runner)
-    audio = FileAudioSource(bundled_speech(), block_ms, realtime=True)
+    audio = FileAudioSource(speech, block_ms, realtime=True)
     args = argparse.Namespace(delay_ms=delay_ms, play=False, play_device=None)
     session = sync.session_from_args(
         args, engine, block_ms=block_ms, paced=True, play_auto=False, out=sys.stderr
@@ -96,7 +113,7 @@ def run_row(name: str, *, seconds: float, block_ms: float, delay_ms: str, model:
         "delay_ms": delay_ms,
         "playback_delay_ms": stats.get("playback_delay_ms"),
         "algorithmic_ms": 1e3 * sync.engine_latency_s(engine),
-        "sound_to_bus_ms": {k: lat.get(k) for k in ("p50", "p99", "max")},
+        "sound_to_bus_ms": {k: lat.get(k) for k in ("p50", "p99")},
         "engine_latency_ms": stats["source"]["summary"]["latency_ms"],
         "due_error_ms": due[0] if due else None,
         "frames": stats["frames"],
@@ -123,6 +140,10 @@ def main() -> int:
     ap.add_argument("--old-model", help="exported model for the old row (default: bundled)")
     ap.add_argument("--delay-ms", default="auto", help="L for the new rows: auto (default) or MS")
     a = ap.parse_args()
+    import tempfile
+
+    tmp = tempfile.TemporaryDirectory(prefix="latency-e2e-")
+    speech = looped_speech(a.seconds, Path(tmp.name))
     out = []
     for name in a.rows:
         cfg = ROWS[name]
@@ -133,6 +154,7 @@ def main() -> int:
             block_ms=cfg["block_ms"],
             delay_ms=a.delay_ms if cfg["new"] else cfg["delay_ms"],
             model=a.model if cfg["new"] else a.old_model,
+            speech=speech,
         )
         row["wall_s"] = time.monotonic() - t
         print(json.dumps(row), flush=True)
@@ -148,6 +170,7 @@ def main() -> int:
         "host_load_1min": os.getloadavg()[0],
     }
     print(json.dumps(summary), flush=True)
+    tmp.cleanup()
     return 0
 
 

@@ -6,8 +6,9 @@ Two voices behind one small interface (``synthesize(text) -> (n,) float32 at 16 
   as a subprocess (text on stdin, never on the command line; a WAV on stdout) with a timeout,
   and its 22.05 kHz output is resampled to 16 kHz with soxr.
 - ``PiperTts``: a Piper voice (``VOICE.onnx`` + ``VOICE.onnx.json``) that the user has
-  downloaded, run by the ``piper-tts`` package (``pip install piper-tts``) on onnxruntime.
-  Nothing is ever fetched: a missing file or package is a one-line error saying what to get.
+  downloaded, run by the ``piper-tts`` package (``pip install piper-tts``; GPL-3.0, so it runs
+  as a separate program like espeak-ng, never imported here), one process per line. Nothing is
+  ever fetched: a missing file or package is a one-line error saying what to get.
 
 ``SpeechSource`` is an ``AudioSource`` (``speechact.driver.audio``): it speaks one text, or the
 lines of a text stream (stdin: a chatbot's replies) one after another, and between them keeps
@@ -38,6 +39,9 @@ ESPEAK_DEFAULT_VOICE = "en-us"
 # espeak-ng renders ~100x faster than real time; the timeout only catches a hung process.
 ESPEAK_TIMEOUT_BASE_S = 10.0
 ESPEAK_TIMEOUT_PER_CHAR_S = 0.01
+# Piper loads its voice (tens of MB of ONNX) for every line, then renders ~10x real time on a CPU.
+PIPER_TIMEOUT_BASE_S = 60.0
+PIPER_TIMEOUT_PER_CHAR_S = 0.05
 MAX_LINE_CHARS = 5000  # one line of a chat reply; longer is most likely not text
 LEAD_SILENCE_S = 0.5  # before the first line: the stream and the robot's ramp start at rest
 TAIL_SILENCE_S = 1.0  # after the last line: the last words' motion completes, the body settles
@@ -111,9 +115,26 @@ class EspeakTts:
         return to_16k(x, rate)
 
 
+def _piper_command() -> list[str] | None:
+    """How to run Piper: its ``piper`` program on PATH (e.g. ``pipx install piper-tts``), else
+    ``python -m piper`` where the piper-tts package is installed beside us; None if neither."""
+    import importlib.util
+    import sys
+
+    exe = shutil.which("piper")
+    if exe is not None:
+        return [exe]
+    try:
+        found = importlib.util.find_spec("piper") is not None
+    except (ImportError, ValueError):
+        found = False
+    return [sys.executable, "-m", "piper"] if found else None
+
+
 class PiperTts:
     """A Piper voice the user downloaded: ``model`` = VOICE.onnx, its config VOICE.onnx.json
-    beside it (or ``config``). Needs the ``piper-tts`` package."""
+    beside it (or ``config``). Piper (the ``piper-tts`` package, GPL-3.0) runs as a separate
+    program, like espeak-ng: one process per line, text on stdin, a WAV file out."""
 
     def __init__(self, model: str | Path, config: str | Path | None = None) -> None:
         model = Path(model)
@@ -128,29 +149,45 @@ class PiperTts:
             raise InputError(
                 f"--voice {model}: its config {config.name} is missing (Piper voices come as a pair)"
             )
-        try:
-            from piper import PiperVoice
-        except ImportError:
+        cmd = _piper_command()
+        if cmd is None:
             raise InputError(
                 f"--voice {model}: Piper voices need the piper-tts package (pip install piper-tts)"
-            ) from None
-        try:
-            self._voice = PiperVoice.load(str(model), config_path=str(config))
-        except Exception as e:
-            raise InputError(f"--voice {model}: not a usable Piper voice ({_one_line(str(e))})") from None
+            )
+        self.command = [*cmd, "--model", str(model.resolve()), "--config", str(config.resolve())]
+        self.model = model
         self.name = f"piper ({model.name})"
 
     def synthesize(self, text: str) -> np.ndarray:
-        parts, rate = [], None
-        try:
-            for chunk in self._voice.synthesize(text):
-                parts.append(np.asarray(chunk.audio_float_array, np.float32).reshape(-1))
-                rate = chunk.sample_rate
-        except Exception as e:
-            raise InputError(f"{self.name}: synthesis failed ({_one_line(str(e))})") from None
-        if not parts:
-            return np.zeros(0, np.float32)
-        return to_16k(np.concatenate(parts), rate)
+        """Speech for ``text`` (16 kHz mono float32); InputError when Piper fails."""
+        import tempfile
+
+        import soundfile as sf
+
+        line = " ".join(text.split())  # one line: Piper speaks stdin line by line
+        timeout = PIPER_TIMEOUT_BASE_S + PIPER_TIMEOUT_PER_CHAR_S * len(line)
+        with tempfile.TemporaryDirectory(prefix="speechact-piper-") as d:
+            out = Path(d) / "line.wav"
+            try:
+                p = subprocess.run(
+                    [*self.command, "--output-file", str(out)],
+                    input=(line + "\n").encode("utf-8"),
+                    capture_output=True,
+                    timeout=timeout,
+                )
+            except subprocess.TimeoutExpired:
+                raise InputError(f"{self.name}: no speech after {timeout:g} s") from None
+            except OSError as e:
+                raise InputError(f"{self.name}: cannot run {self.command[0]} ({e})") from None
+            if p.returncode != 0 or not out.is_file():
+                lines = p.stderr.decode("utf-8", "replace").strip().splitlines()
+                why = _one_line(lines[-1]) if lines else f"exit status {p.returncode}"
+                raise InputError(f"--voice {self.model}: Piper failed ({why})")
+            try:
+                x, rate = sf.read(str(out), dtype="float32", always_2d=True)
+            except Exception as e:
+                raise InputError(f"{self.name}: its output is not a WAV ({_one_line(str(e))})") from None
+        return to_16k(x, rate)
 
 
 def open_tts(voice: str | None = None, *, espeak_voice: str = ESPEAK_DEFAULT_VOICE, words_per_minute=None):

@@ -164,7 +164,7 @@ def test_missing_voice_files_and_package_are_one_line_errors(tmp_path, monkeypat
     assert p.returncode == 2 and "v.onnx.json is missing" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
     (tmp_path / "v.onnx.json").write_text("{}")
-    monkeypatch.setitem(sys.modules, "piper", None)  # as if piper-tts were not installed
+    monkeypatch.setattr(tts, "_piper_command", lambda: None)  # as if piper-tts were not installed
     with pytest.raises(InputError, match="pip install piper-tts"):
         tts.PiperTts(onnx)
     with pytest.raises(InputError, match="expected a Piper voice model"):
@@ -225,3 +225,76 @@ def test_speech_source_paces_lines_with_silence_between_and_a_lead_and_tail():
     tail = int(tts.TAIL_SILENCE_S * 16000)
     assert x.shape[0] == int(round(two["end_s"] * 16000)) + tail and np.all(x[-tail:] == 0)
     src.close()
+
+
+def _tone_voice(d: Path) -> Path:
+    """A Piper voice made here (no download): the real Piper program runs it like any voice.
+    Text phonemes (one per character); the 'network' turns each phoneme id into 256 samples of a
+    tone whose pitch follows the id, at 22.05 kHz."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    ramp = helper.make_tensor("ramp", TensorProto.FLOAT, [256], (np.arange(256) * 0.004).tolist())
+    nodes = [
+        helper.make_node("Cast", ["input"], ["ids"], to=TensorProto.FLOAT),
+        helper.make_node("Unsqueeze", ["ids", "axis2"], ["ids3"]),  # (1, N, 1)
+        helper.make_node("Add", ["ids3", "ten"], ["f"]),
+        helper.make_node("Mul", ["f", "ramp"], ["phase"]),  # (1, N, 256)
+        helper.make_node("Sin", ["phase"], ["wave"]),
+        helper.make_node("Mul", ["wave", "gain"], ["scaled"]),
+        helper.make_node("Reshape", ["scaled", "shape"], ["output"]),  # (1, 1, N * 256)
+    ]
+    inits = [
+        ramp,
+        helper.make_tensor("axis2", TensorProto.INT64, [1], [2]),
+        helper.make_tensor("ten", TensorProto.FLOAT, [], [10.0]),
+        helper.make_tensor("gain", TensorProto.FLOAT, [], [0.3]),
+        helper.make_tensor("shape", TensorProto.INT64, [3], [1, 1, -1]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "tone_voice",
+        [
+            helper.make_tensor_value_info("input", TensorProto.INT64, [1, "n"]),
+            helper.make_tensor_value_info("input_lengths", TensorProto.INT64, [1]),
+            helper.make_tensor_value_info("scales", TensorProto.FLOAT, [3]),
+        ],
+        [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 1, "t"])],
+        initializer=inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    path = d / "tone.onnx"
+    onnx.save(model, str(path))
+    chars = "_^$ !'(),-.:;?abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ"
+    config = {
+        "audio": {"sample_rate": 22050},
+        "espeak": {"voice": "en-us"},
+        "phoneme_type": "text",
+        "num_symbols": len(chars),
+        "num_speakers": 1,
+        "phoneme_id_map": {c: [i] for i, c in enumerate(chars)},
+        "inference": {"noise_scale": 0.667, "length_scale": 1.0, "noise_w": 0.8},
+    }
+    (d / "tone.onnx.json").write_text(json.dumps(config))
+    return path
+
+
+@pytest.mark.skipif(
+    not os.environ.get("CI") and tts._piper_command() is None,
+    reason="piper-tts is not installed (the dev extra installs it; CI requires it)",
+)
+def test_a_piper_voice_runs_through_the_piper_program_and_drives_the_stream(tmp_path):
+    voice = _tone_voice(tmp_path)
+    x = tts.PiperTts(voice).synthesize("Hello robot.")
+    # 12 characters + Piper's BOS/EOS/pads, 256 samples each at 22.05 kHz, resampled to 16 kHz
+    assert x.dtype == np.float32 and 12 * 256 * 16000 / 22050 <= x.shape[0] <= 40 * 256 * 16000 / 22050
+    assert np.abs(x).max() > 0.1
+    stats = tmp_path / "s.json"
+    p = _say(
+        ["Hello robot.", "--voice", str(voice), "--fast", "--no-play", "--stats-json", str(stats)],
+        cwd=tmp_path,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads(stats.read_text())
+    assert s["source"]["audio"]["voice"] == "piper (tone.onnx)" and s["frames"] > 30
