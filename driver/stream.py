@@ -165,8 +165,9 @@ def run_stream(
     ``due_s`` before any sink sees it; the session's released sinks (which must be in ``sinks``:
     the avatars) are written by its release thread at ``due_s``, the others (recorders, robots
     with their own playout) at once. None: every sink gets every frame at once, ``due_s`` None.
-    freeze_gc: ``gc.freeze()`` once the sinks are open, so that a full collection late in a long
-    stream does not walk the start-up heap (default: with ``sync``, the live path).
+    freeze_gc: collect and ``gc.freeze()`` the start-up heap (before the sinks open, frozen again
+    after), so that a full collection late in a long stream does not walk it and stall every
+    thread (default: with ``sync``, the live path).
     """
     opened: list[Sink] = []
     frames = 0
@@ -182,6 +183,13 @@ def run_stream(
     gc_frozen = False
     try:
         with sigterm_raises():
+            # The full collection runs before the sinks open: it holds the interpreter for
+            # 50-150 ms on a busy host, longer than a robot's control tick and its servos' bus
+            # watchdog (100 ms). Freezing is O(1): once more after the sinks open.
+            gc_frozen = freeze_gc if freeze_gc is not None else sync is not None
+            if gc_frozen:
+                gc.collect()
+                gc.freeze()
             for sink in sinks:
                 sink.open()
                 opened.append(sink)
@@ -190,10 +198,8 @@ def run_stream(
                 sync_open = True
                 for line in sync.open():
                     console.message(line)
-            if freeze_gc if freeze_gc is not None else sync is not None:
-                gc.collect()
+            if gc_frozen:
                 gc.freeze()
-                gc_frozen = True
             for batch in source.frames():
                 for frame in batch:
                     if duration_s is not None and frame.t_s >= duration_s:
