@@ -297,6 +297,8 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
                         "block": 1e3 * block / SAMPLE_RATE_HZ,
                         "model_lookahead": 1e3 * meta.lookahead_s,
                     },
+                    # the speaking probability trails the audio by this (0 with the centred MFCC)
+                    "vad_lag_ms": engine.stats()["vad_lag_ms"],
                 }
             )
     return rows

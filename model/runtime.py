@@ -1039,6 +1039,8 @@ class MotionEngine:
             "seed": self.seed,
             "lookahead_ms": 1e3 * self.meta.lookahead_s,  # latency the model's lookahead adds
             "vad": self._vad is not None,
+            # how far the speaking probability trails the audio (the VAD's lag: causal MFCC)
+            "vad_lag_ms": None if self._vad is None else 1e3 * self._vad.lag_samples / SAMPLE_RATE_HZ,
             "idle": self._shaper is not None,
             "expressiveness": self.expressiveness,
             "speech_frames": self._speech_frames,

@@ -564,6 +564,7 @@ def test_causal_features_model_streams_exactly_with_the_vad(causal, torch_runner
         for f in engine.push(x[i : i + 320], arrival_s=float(i)):
             seen[f.index] = (f.origin_s, f.speech_prob)
     tail = engine.flush()
+    assert engine.stats()["vad_lag_ms"] == pytest.approx(1e3 * lag / 16000)
     probs = [p for _, p in seen.values()] + [f.speech_prob for f in tail]
     np.testing.assert_array_equal(np.array(probs, np.float32), ref["speech_prob"])
     for index, (origin, _) in seen.items():
