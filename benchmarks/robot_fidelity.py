@@ -15,8 +15,9 @@ Rows (one JSON line each), per robot and take, direction errors in degrees {p50,
 - ``retarget``: FK of the retargeted angles (before the safety filter, limits not applied);
 - ``limits``: the same angles clipped to the joint limits;
 - ``commanded``: what the filter sends to the bus (limits, velocity, acceleration);
-plus the clamps by cause and phase, late frames / starved ticks, and the play-out error (tau of
-the command minus t - L; 0 with due times).
+plus the clamps by cause and phase, late frames / starved ticks, the play-out delay (wall time
+minus the stream time played: L exactly with due times) and the joints whose targets leave their
+limits in more than 1 % of the frames.
 
 ``--limits-scale S`` multiplies every joint's velocity and acceleration limits (what the filter
 achieves where the limits allow the human's motion). ``--filter stationary`` runs the filter as
@@ -181,10 +182,10 @@ def run_one(robot, poses, args, rng) -> dict:
     )
     row["late_frames"] = sup.late_frames
     row["starved_ticks"] = sup.starved_ticks
-    row["playout_error_ms"] = stats(np.abs(live - L - taus) * 1e3)
+    row["playout_delay_ms"] = stats((live - taus) * 1e3)  # wall time - stream time played: L with due times
     pinned = {}
     for j_i, j in enumerate(robot.joints):
-        frac = float(np.mean((targets[:, j_i] <= j.min_rad) | (targets[:, j_i] >= j.max_rad)))
+        frac = float(np.mean((targets[:, j_i] < j.min_rad - 1e-9) | (targets[:, j_i] > j.max_rad + 1e-9)))
         if frac > 0.01:
             pinned[j.name] = round(frac, 3)
     row["targets_outside_limits"] = pinned

@@ -5,20 +5,27 @@ Three pieces, all driven by explicit time stamps so that tests replay them exact
 - ``SafetyFilter``: one command vector per control tick. Non-finite targets are replaced by
   the joint's last finite target (the command keeps easing toward the last safe value instead
   of stopping dead, which would break the acceleration limit); targets are clipped to the joint
-  limits; the step from the previous command obeys the velocity limit, the acceleration limit
-  and a braking curve (never faster than what can stop at the target); the result is clipped to
-  the limits again. So every command it returns is inside [min_rad, max_rad] and differs from
-  the previous one by at most ``max_velocity_rad_s * dt``.
-- ``Timeline``: a jitter buffer that turns 30 fps frames (which may arrive in bursts, e.g. one
-  model window of 4 frames at once) into a target at any control tick: frames are placed on
-  the stream clock (``t_s``), played out at ``t_s + offset`` where ``offset`` tracks the
-  latest arrival relative to the stream clock, and linearly interpolated between frames.
+  limits. It follows the target's *trajectory*: given the target's velocity it feeds that
+  forward and brakes only the gap between command and target, so a target within the limits is
+  followed exactly, with no lag (braking as if the target stood still made a moving joint trail
+  by about v / (2 a): 60-70 ms on a 0.3 rad, 2 Hz sine at XM430-W350 limits). The step obeys
+  the acceleration and velocity limits and a braking curve for each position limit (exact for
+  the discrete steps), so every command it returns is inside [min_rad, max_rad], differs from
+  the previous one by at most ``max_velocity_rad_s * dt``, and changes the velocity by at most
+  ``max_acceleration_rad_s2 * dt``.
+- ``Timeline``: the play-out of 30 fps frames (which may arrive in bursts, e.g. one model window
+  of 4 frames at once) onto the control clock: with ``MotionFrame.due_s`` the target at wall time
+  t is the pose of stream time t - L exactly (late frames: hold, never extrapolate, counted);
+  without, a jitter buffer plays ``t_s + offset`` where ``offset`` tracks the latest arrival.
+  Between frames a cubic Hermite curve (continuous velocity), with its velocity and acceleration
+  for the filter.
 - ``Supervisor``: the phases around the filter. ``waiting`` (hold the present positions until
   the first frame), ``ramp`` (minimum-jerk blend from where the servos are to the live target,
   at least ``startup_ramp_s`` and slow enough for ``ease_speed_fraction`` of the velocity
   limits), ``track``, ``watchdog`` (no frame for ``watchdog_ms``: ease to neutral; frames
   coming back ramp again), ``shutdown`` (ease to neutral, then ``done`` when every joint is
-  within ``neutral_tolerance_rad`` and still, or after ``shutdown_timeout_s``).
+  within ``neutral_tolerance_rad`` and still, or after ``shutdown_timeout_s``). Clamps are
+  counted by cause (position, velocity, acceleration) and by phase (ramp, tracking, ease).
 """
 
 from __future__ import annotations

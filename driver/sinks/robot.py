@@ -547,7 +547,7 @@ class RobotSink:
         cause, phase = top["clamps"]["by_cause"], top["clamps"]["by_phase"]
         clamp = (
             f"clamp {top['clamped']} (pos {cause.get('position', 0)} vel {cause.get('velocity', 0)} "
-            f"acc {cause.get('acceleration', 0)}; ramp {phase.get('ramp', 0)} ease {phase.get('ease', 0)})"
+            f"acc {cause.get('acceleration', 0)}; start {phase.get('ramp', 0)} ease {phase.get('ease', 0)})"
         )
         line = f"robot {phases} {hz:.0f}Hz lat {lat_s} {clamp} faults {nf}"
         for name, s in per.items():  # a lost port or a stopped loop outranks everything else

@@ -60,7 +60,7 @@ def test_frames_with_due_times_are_commanded_at_their_due_time():
     assert 0 <= s["late_frames"] <= 120 // 8, s["late_frames"]
     assert s["limit_violations"] == 0 and s["velocity_violations"] == 0
     assert s["acceleration_violations"] == 0
-    assert "clamp" in s["status"] and "ramp" in s["status"] and "ease" in s["status"]
+    assert "clamp" in s["status"] and "start" in s["status"] and "ease" in s["status"]
     for key in ("by_cause", "by_phase"):
         assert set(s["clamps"][key]) == set(bus["clamps"][key])
 
