@@ -101,14 +101,32 @@ def summary_lines(stats: dict, record: Path) -> list[str]:
         f"audio        {_fmt(stats.get('audio_s'), ' s')}  ->  {stats.get('frames', 0)} frames at 30 fps",
         f"compute      real-time factor {_fmt(stats.get('rtf'), '', 3)}, "
         f"window step p50 {_fmt(step.get('p50'), ' ms', 2)} / p99 {_fmt(step.get('p99'), ' ms', 2)}",
-        f"latency      audio -> bus write p50 {_fmt(lat.get('p50'), ' ms')} "
-        f"/ p99 {_fmt(lat.get('p99'), ' ms')}",
+        latency_line(stats, lat),
         f"robot bus    {stats.get('bus_writes', 0)} sync writes at {_fmt(stats.get('bus_hz'), ' Hz')}, "
         f"{stats.get('clamped', 0)} commands clamped by the safety filter, "
         f"{stats.get('limit_violations', 0)} limit violations, faults: {faults or 'none'}",
         sync_line(stats),
         f"recording    {record}",
     ]
+
+
+def latency_line(stats: dict, lat: dict) -> str:
+    """From the block that completed a frame's window to the bus write that played it; with a
+    constant latency, also the sound -> bus write figure (L + the robot's lateness past due)."""
+    p50, p99 = _fmt(lat.get("p50"), " ms"), _fmt(lat.get("p99"), " ms")
+    line = f"latency      audio -> bus write p50 {p50} / p99 {p99}"
+    s = stats.get("sync")
+    if not s:
+        return line
+    buses = ((stats.get("sinks") or {}).get("robot") or {}).get("buses") or {}
+    due = [b["due_error_ms"] for b in buses.values() if (b.get("due_error_ms") or {}).get("p50") is not None]
+    if due:
+        worst = max(due, key=lambda d: d["p99"])
+        line += (
+            f"; sound -> bus write = L {_fmt(s.get('playback_delay_ms'), ' ms', 0)} + p50 "
+            f"{_fmt(worst['p50'], ' ms')} / p99 {_fmt(worst['p99'], ' ms')}"
+        )
+    return line
 
 
 def sync_line(stats: dict) -> str:
