@@ -15,6 +15,9 @@ sound -> bus write. Printed: one JSON line per configuration, then a summary lin
   their audio time + L, the robot playing them out at their due times;
 - ``new_block10``: the same with 10 ms audio blocks (one block less of waiting in L).
 
+The summary adds ``full_gc_ms``: a full garbage collection in such a process after start-up,
+with and without ``gc.freeze()`` (which the live path applies).
+
 ``--model DIR`` runs another exported model (e.g. one with causal MFCC framing) for the new
 rows; ``--old-model DIR`` for the old row (default: the bundled model for both).
 
@@ -125,6 +128,39 @@ def run_row(
     }
 
 
+def full_gc_ms() -> dict:
+    """What a full garbage collection costs in a live process after start-up (the bundled
+    engine and the robot on the mock bus loaded and open), before and after ``gc.freeze()``
+    (``run_stream`` freezes the start-up heap on the live path): every thread waits that long."""
+    import gc
+
+    from speechact.driver.commands.demo import bundled_robot
+    from speechact.driver.sinks.robot import make_robot_sink
+    from speechact.model.runtime import MotionEngine, open_runner
+
+    engine = MotionEngine(open_runner(None))  # noqa: F841 (kept alive: its objects are the heap)
+    robot, cleanup = make_robot_sink(bundled_robot(), bus_spec="mock")
+    robot.open()
+    try:
+
+        def timed() -> list[float]:
+            out = []
+            for _ in range(5):
+                t = time.perf_counter()
+                gc.collect()
+                out.append(1e3 * (time.perf_counter() - t))
+            return out
+
+        tracked = len(gc.get_objects())
+        before = timed()
+        gc.freeze()
+        after = timed()
+        gc.unfreeze()
+    finally:
+        cleanup()
+    return {"tracked_objects": tracked, "unfrozen_ms": before, "frozen_ms": after}
+
+
 ROWS = {
     "old": {"block_ms": 20.0, "delay_ms": "off", "new": False},
     "new": {"block_ms": 20.0, "delay_ms": "auto", "new": True},
@@ -167,6 +203,7 @@ def main() -> int:
             and (r["sound_to_bus_ms"]["p99"] or 1e9) <= GOAL_P99_MS
             for r in out
         },
+        "full_gc_ms": full_gc_ms(),
         "host_load_1min": os.getloadavg()[0],
     }
     print(json.dumps(summary), flush=True)
