@@ -58,36 +58,29 @@ DRAIN_EXTRA_S = 1.0  # at a normal end the release thread presents what is left:
 STOP_TIMEOUT_S = 2.0
 
 
-def algorithmic_latency_s(meta, vad_window_samples: int | None = None) -> float:
+def algorithmic_latency_s(meta) -> float:
     """The engine's built-in latency for a model (``runtime.ModelMeta``), in seconds: the most any
     frame's audio start precedes the arrival of the last sample its window needs (frame n of code
     window k is handed on once the MFCC frame of window k + d's last frame is complete, d the
-    model's ``lookahead_windows``, and, with a voice-activity detector of ``vad_window_samples``
-    windows, once the detector has scored that frame too). About window (133 ms) + MFCC
-    lookahead + d windows; exact over the framings' period (MFCC centres are rounded to whole
-    samples, detector windows end where they end)."""
+    model's ``lookahead_windows``; the voice-activity detector never holds a window back: with
+    causal features its probabilities lag instead, ``speechact.model.vad.lag_for_features``).
+    About window (133 ms) + MFCC lookahead + d windows; exact over the framing's period (MFCC
+    centres are rounded to whole samples)."""
     w_m, d, cfg = int(meta.w_m), int(meta.lookahead_windows), meta.features
     fps = 30
-    period_frames = math.lcm(fps, w_m)  # the MFCC frame centres repeat every 30 frames
-    if vad_window_samples:  # detector windows: every lcm(W, 16000 / 30 * k) samples
-        w = int(vad_window_samples)
-        period_frames = math.lcm(period_frames, fps * w // math.gcd(fps * w, SAMPLE_RATE_HZ))
+    period_windows = math.lcm(fps, w_m) // w_m  # the MFCC frame centres repeat every 30 frames
     worst = 0.0
-    for k in range(period_frames // w_m):
+    for k in range(period_windows):
         first = k * w_m  # the window's first frame waits longest
         last = (k + d) * w_m + w_m - 1  # the last frame of window k + d
         ready = frame_last_sample(last, cfg) + 1  # samples needed
-        if vad_window_samples:  # the detector scores frame n once 16000 (n + 1) <= 30 W windows
-            windows = -(-(SAMPLE_RATE_HZ * (last + 1)) // (fps * w))
-            ready = max(ready, windows * w)
         worst = max(worst, ready / SAMPLE_RATE_HZ - first / fps)
     return worst
 
 
 def engine_latency_s(engine) -> float:
-    """``algorithmic_latency_s`` for a ``MotionEngine`` (its model and its detector, if any)."""
-    vad = getattr(engine, "_vad", None)
-    return algorithmic_latency_s(engine.meta, getattr(vad, "window_samples", None))
+    """``algorithmic_latency_s`` of a ``MotionEngine``'s model."""
+    return algorithmic_latency_s(engine.meta)
 
 
 @dataclass(frozen=True)

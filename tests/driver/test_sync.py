@@ -14,7 +14,6 @@ import pytest
 from speechact.driver import sync
 from speechact.driver.stream import SinkFailed, exit_status, run_stream
 from speechact.model import features as feat
-from speechact.model import vad as vadmod
 from speechact.model.body import layout
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig
 from speechact.model.frame import MotionFrame
@@ -47,36 +46,29 @@ def _release_tolerance_s() -> float:
 
 
 # ----------------------------------------------------------------------------- L from the model
-def _brute_force_latency_s(w_m: int, d: int, cfg: MfccConfig, vad_window: int | None) -> float:
-    """The engine's rule, sample by sample: window k's frames go out when the MFCC (and the
-    detector, if any) have completed every frame of window k + d."""
-    period = 2 * SAMPLE_RATE_HZ * (vad_window or 1)  # more than a whole period of both framings
+def _brute_force_latency_s(w_m: int, d: int, cfg: MfccConfig) -> float:
+    """The engine's rule, sample by sample: window k's frames go out when the MFCC has completed
+    every frame of window k + d."""
     worst, k = 0.0, 0
-    for s in range(1, period + 1):
+    for s in range(1, 4 * SAMPLE_RATE_HZ):  # two periods of the framing and more
         done = feat.frames_complete(s, cfg)
-        if vad_window:
-            done = min(done, vadmod.frames_complete(s, vad_window))
         while (k + d + 1) * w_m <= done:  # window k is out at s samples
             worst = max(worst, s / SAMPLE_RATE_HZ - k * w_m * FRAME_S)
             k += 1
-        if k * w_m * FRAME_S > 2.0:
-            break
     return worst
 
 
 @pytest.mark.parametrize("framing", ["centered", "causal"])
-@pytest.mark.parametrize("vad_window", [None, 512])
 @pytest.mark.parametrize("d", [0, 1])
-def test_algorithmic_latency_is_the_engines_rule_for_any_framing_detector_and_lookahead(
-    framing, vad_window, d
-):
+def test_algorithmic_latency_is_the_engines_rule_for_either_framing_and_lookahead(framing, d):
     cfg = MfccConfig(framing=framing)
     meta = types.SimpleNamespace(w_m=4, lookahead_windows=d, features=cfg)
-    got = sync.algorithmic_latency_s(meta, vad_window)
-    assert got == pytest.approx(_brute_force_latency_s(4, d, cfg, vad_window), abs=1 / SAMPLE_RATE_HZ)
+    got = sync.algorithmic_latency_s(meta)
+    assert got == pytest.approx(_brute_force_latency_s(4, d, cfg), abs=1 / SAMPLE_RATE_HZ)
     # the window (3.5 frames to the last centre) + the lookahead: 181 ms centred, 133 ms causal
     base = (feat.frame_last_sample(3, cfg) + 1) / SAMPLE_RATE_HZ
-    assert got >= base + d * 4 * FRAME_S - 1e-9
+    assert got == pytest.approx(base + d * 4 * FRAME_S, abs=1 / SAMPLE_RATE_HZ)
+    assert got == pytest.approx({"centered": 0.1807, "causal": 0.1334}[framing] + d * 4 * FRAME_S, abs=2e-4)
 
 
 def test_the_bundled_engine_hands_frames_on_no_later_than_its_algorithmic_latency():
