@@ -44,12 +44,14 @@ from speechact.model.features import SAMPLE_RATE_HZ, frame_last_sample
 from speechact.model.frame import MotionFrame
 
 # Margin of L above the algorithmic latency and the block: what a frame may spend between the
-# arrival of its last audio block and its release. Engine compute for that block (features, VAD,
-# one window step: ~5 ms p50 for the bundled model, p99 up to ~20 ms on a busy 2-core host), the
-# writes to the sinks before it (recorder, robot queue: < 1 ms), the release thread's wake-up
-# (the GIL switch interval, 5 ms, when another thread holds it) and a live source's delivery
-# jitter above its fastest block (a few ms for PortAudio callbacks). Measured on the reference
-# host: see benchmarks/latency_e2e.py and the README's latency table.
+# arrival of its last audio block and its release. Engine compute for that block (features, VAD
+# and one window step, batched per window: ~5-10 ms for the bundled model on a quiet host), the
+# writes to the sinks before it (recorder, robot queue: < 1 ms), the release thread's wake-up (up
+# to the interpreter's 5 ms switch interval when another thread holds it) and a live source's
+# delivery jitter above its fastest block (a few ms for PortAudio callbacks). On the 2-core CI
+# host shared with other test runs the engine measured 20-27 ms p50 and 40-75 ms p99 from block
+# to frame (benchmarks/latency_e2e.py): the frames past the margin are late (counted, presented
+# at once) and --delay-ms raises L for such a machine.
 MARGIN_MS = 30.0
 CLOCK_WINDOW_S = 2.0  # lower envelope over this much audio: ~0.2 ms of crystal drift, many blocks
 CLOCK_SLEW = 0.05  # when the envelope rises, the offset follows at most 50 ms per s of audio
