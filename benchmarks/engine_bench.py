@@ -33,9 +33,11 @@ Rows (``"runner"``):
   visemes, blinks, gaze) and ``engine_other`` (the rest of ``push``: buffering, frames);
   ``stage_rtf`` the same over the window's audio time; ``rtf``: push compute / audio
   (wall clock, as ``speechact stream`` reports it), ``cpu_rtf``: the same in this thread's CPU
-  time (not inflated by other processes on a busy machine). ``analysis``: ``batched`` is the
-  engine (audio analyses once per code window), ``per_block`` the baseline before issue #11's
-  batching (every block analysed as it arrives; --no-paced-baseline skips it).
+  time (not inflated by other processes on a busy machine), ``process_cpu_rtf``: the whole
+  process's CPU time over the stream (with --threads > 1 onnxruntime's worker threads too).
+  ``analysis``: ``batched`` is the engine (audio analyses once per code window), ``per_block``
+  the baseline before issue #11's batching (every block analysed as it arrives;
+  --no-paced-baseline skips it).
   Window, lookahead and block sizes come from the model's metadata (``model.json``).
 
 ``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
@@ -224,6 +226,7 @@ def stream_paced(engine: MotionEngine, audio: LoopedAudio, seconds: float, paced
     blocks = int(seconds * SAMPLE_RATE_HZ) // audio.block
     push_s, cpu_s, latency_s, late = np.empty(blocks), np.empty(blocks), [], 0
     stepped = np.zeros(blocks, bool)
+    p0 = time.process_time()  # every thread of the process: onnxruntime's workers too
     t0 = time.monotonic()
     for i in range(blocks):
         x = audio.next()
@@ -244,6 +247,7 @@ def stream_paced(engine: MotionEngine, audio: LoopedAudio, seconds: float, paced
     return {
         "push_s": push_s,
         "cpu_s": cpu_s,
+        "process_cpu_s": time.process_time() - p0,
         "stepped": stepped,
         "latency_s": np.asarray(latency_s),
         "audio_s": blocks * block_s,
@@ -282,6 +286,7 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
                     "windows": windows,
                     "rtf": push_total / run["audio_s"],
                     "cpu_rtf": float(run["cpu_s"].sum()) / run["audio_s"],
+                    "process_cpu_rtf": run["process_cpu_s"] / run["audio_s"],
                     "stage_cpu_ms_per_window": per_window,
                     "stage_rtf": {k: v / window_ms for k, v in per_window.items()},
                     "push_ms": pct(run["push_s"]),

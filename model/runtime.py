@@ -566,6 +566,10 @@ class OnnxRunner:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        # Worker threads that spin after each call burn a core between windows: with 2 threads,
+        # paced, the process used 0.63-0.68 of a core (wall RTF 0.24-0.30) with spinning and
+        # 0.06-0.07 (0.10-0.12) without (benchmark notes in README); no effect at 1 thread.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
