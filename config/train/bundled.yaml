@@ -2,6 +2,9 @@
 # sizes on the two real BEAT2 takes (speaker 2 "scott", 124 s; the last 20 % of each take held
 # out), shorter than `small` so that it trains in under an hour on a 2-core CPU, with a higher
 # learning rate to make up for the fewer steps. Reproduce with: bash scripts/train_bundled.sh DATA_DIR
+# The model sizes now use the causal MFCC framing (config/model/small.yaml); the shipped model was
+# trained with the centred one (`features: {framing: centered}`): a causal retrain was measured and
+# not shipped (model/assets/MODEL_CARD.md, "Causal-MFCC retrain").
 model: small
 seed: 0
 data:
