@@ -675,11 +675,13 @@ class MicAudioSource:
                 yield block, arrival - (rest + (len(out) - 1 - j) * self.block) / SAMPLE_RATE_HZ
 
     def close(self) -> None:
-        """Stop and close the input stream (idempotent)."""
+        """Abort and close the input stream (idempotent). Abort, not stop: PortAudio's stop waits
+        for the device's next buffer, forever when the device delivers nothing (a suspended or
+        unplugged microphone)."""
         stream, self._stream = self._stream, None
         if stream is not None:
             try:
-                stream.stop()
+                stream.abort()
             finally:
                 stream.close()
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -164,6 +165,34 @@ def test_mic_source_blocks_are_timed_from_the_adc(mic):
     # PortAudio's ADC times, at most a device buffer here).
     assert arrivals[-1] - arrivals[0] == pytest.approx(49 * 0.020, abs=0.1)
     assert st["input_latency_ms"]["p50"] < 200.0
+
+
+def test_a_slow_first_block_is_waited_for_longer_than_a_gap(mic):
+    # Between blocks the wait is short (0.5 s here); the first block may take longer (1-2 s
+    # through ALSA -> PulseAudio on a desktop): it is waited for up to first_block_timeout_s.
+    mic.suspend_mic(True)
+    resume = threading.Timer(1.0, mic.suspend_mic, args=(False,))
+    src = MicAudioSource(20.0, device=mic.mic, queue_timeout_s=0.5)
+    try:
+        resume.start()
+        blocks = src.blocks()
+        first = next(blocks)
+        second = next(blocks)  # and then it streams
+    finally:
+        src.close()
+        resume.join(timeout=5)
+        mic.suspend_mic(False)
+    assert first[0].shape == second[0].shape == (block_samples(20.0),)
+    assert src.stats()["first_block_ms"] >= 1000.0
+    # With the first wait as short as the others, the same start fails, in one line.
+    mic.suspend_mic(True)
+    src = MicAudioSource(20.0, device=mic.mic, queue_timeout_s=0.5, first_block_timeout_s=0.5)
+    try:
+        with pytest.raises(InputError, match=r"^mic 'speechact_mic': no audio at start from .* for 0.5 s$"):
+            next(iter(src.blocks()))
+    finally:
+        src.close()
+        mic.suspend_mic(False)
 
 
 def test_mic_by_index_and_selection_errors(mic):

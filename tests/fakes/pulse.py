@@ -13,6 +13,8 @@ It serves:
   null sink ``speechact_mic_feed``. ``feed(wav)`` plays a file there with ``paplay``; the null
   sink consumes it on its own timer, so the microphone delivers it paced in real time, as a
   live voice would (ALSA's ``file`` plugin with a ``null`` slave would deliver it instantly).
+  ``suspend_mic(True)`` stops it delivering anything until ``suspend_mic(False)``: a device
+  that is slow to start, as the issue saw through ALSA -> PulseAudio (first block after 1-2 s).
 
 PortAudio, as Debian builds it (``libportaudio2``), talks ALSA only; ALSA's ``pulse`` plugin
 (``libasound2-plugins``) connects ALSA clients to a PulseAudio server. ``env`` (for a
@@ -138,8 +140,8 @@ class VirtualAudio:
         for m in modules:
             cmd += ["-L", m]
         with open(self.log, "wb") as log:
-            self._proc = subprocess.Popen(
-                cmd, env=self.env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+            self._proc = _spawn(
+                cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                 start_new_session=True,
             )  # fmt: skip
         deadline = time.monotonic() + START_TIMEOUT_S
@@ -162,7 +164,7 @@ class VirtualAudio:
         for source in (f"{SPEAKER}.monitor", MIC):
             out = self.root / f"keepalive-{source}.raw"
             self._keepalive.append(
-                subprocess.Popen(
+                _spawn(
                     [
                         "parec",
                         f"--device={source}",
@@ -174,7 +176,6 @@ class VirtualAudio:
                         str(out),
                     ],
                     env=self.env,
-                    stdin=subprocess.DEVNULL,
                     stdout=subprocess.DEVNULL,
                     stderr=subprocess.DEVNULL,
                 )  # fmt: skip
@@ -220,25 +221,29 @@ class VirtualAudio:
             raise RuntimeError(f"pactl {' '.join(args)}: {r.stderr.strip()}")
         return r.stdout
 
+    def suspend_mic(self, suspended: bool) -> None:
+        """Suspend (no audio at all for its clients) or resume the virtual microphone."""
+        self.pactl("suspend-source", MIC, "1" if suspended else "0")
+
     # -- clients ------------------------------------------------------------------------------
 
     def feed(self, wav: str | Path) -> subprocess.Popen:
         """Start playing ``wav`` into the virtual microphone, in real time; returns the player
         (stopped at the end of the test if still running)."""
-        p = subprocess.Popen(
+        p = _spawn(
             ["paplay", f"--device={MIC_FEED}", "--latency-msec=20", str(wav)],
-            env=self.env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
         self._children.append(p)
         return p
 
     def record_speaker(self, out: str | Path, rate_hz: int = 16000) -> subprocess.Popen:
         """Start recording the virtual speaker's monitor to ``out`` (raw float32 little-endian
-        mono at ``rate_hz``); stop it with ``stop_recording``."""
-        p = subprocess.Popen(
+        mono at ``rate_hz``); ``terminate()`` it to stop (stopped at the end of the test anyway)."""
+        p = _spawn(
             ["parec", f"--device={SPEAKER}.monitor", "--format=float32le", f"--rate={rate_hz}",
              "--channels=1", "--latency-msec=10", "--raw", str(out)],
-            env=self.env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+            env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         )  # fmt: skip
         self._children.append(p)
         return p
@@ -271,6 +276,22 @@ class VirtualAudio:
         if r.returncode != 0:
             raise RuntimeError(f"sounddevice in a subprocess failed: {r.stderr.strip()[-500:]}")
         return r.stdout.split("\n")
+
+
+def _spawn(cmd: list[str], **kw) -> subprocess.Popen:
+    """Popen with no stdin, dying with this process (see _die_with_parent)."""
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent, **kw)
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the test process dies (even by SIGKILL), so a
+    killed pytest leaves no server or player behind (Linux's PR_SET_PDEATHSIG)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def _reinit_portaudio() -> None:
