@@ -45,7 +45,7 @@ from speechact.model.frame import MotionFrame
 
 # Margin of L above the algorithmic latency and the block: what a frame may spend between the
 # arrival of its last audio block and its release. Engine compute for that block (features, VAD
-# and one window step, batched per window: ~5-10 ms for the bundled model on a quiet host), the
+# and one window step, batched per window: 10 ms p50 for the bundled model, viewer only), the
 # writes to the sinks before it (recorder, robot queue: < 1 ms), the release thread's wake-up (up
 # to the interpreter's 5 ms switch interval when another thread holds it) and a live source's
 # delivery jitter above its fastest block (a few ms for PortAudio callbacks). On the 2-core CI
