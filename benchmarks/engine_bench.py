@@ -35,7 +35,8 @@ Rows (``"runner"``):
   (wall clock, as ``speechact stream`` reports it), ``cpu_rtf``: the same in this thread's CPU
   time (not inflated by other processes on a busy machine), ``process_cpu_rtf``: the whole
   process's CPU time over the stream (with --threads > 1 onnxruntime's worker threads too).
-  ``analysis``: ``batched`` is the engine (audio analyses once per code window), ``per_block``
+  ``analysis``: ``window`` is the engine analysing the audio once per code window (its
+  default), ``early`` also at the push before the window completes (lower latency), ``per_block``
   the baseline before issue #11's batching (every block analysed as it arrives;
   --no-paced-baseline skips it).
   Window, lookahead and block sizes come from the model's metadata (``model.json``).
@@ -53,6 +54,7 @@ fewer RetNet layers); each row names the translator (audio encoder, onset, layer
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import os
@@ -215,7 +217,7 @@ class PerBlockAnalysis(MotionEngine):
     def push(self, samples, arrival_s=None):
         out = super().push(samples, arrival_s)
         if self._pending_len:  # between windows: analyse this block now (it completes no window)
-            assert not self._consume(self._analyse_pending(), 0.0, None)
+            self._consume(self._analyse_pending(), 0.0, None)
         return out
 
 
@@ -261,7 +263,11 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
     meta = runner.meta
     window_ms = 1e3 * meta.w_m / layout.MOTION_FPS
     rows = []
-    engines = {"batched": MotionEngine, "per_block": PerBlockAnalysis}
+    engines = {
+        "early": functools.partial(MotionEngine, analysis="early"),
+        "window": functools.partial(MotionEngine, analysis="window"),
+        "per_block": PerBlockAnalysis,
+    }
     for block_ms in args.paced_block_ms:
         block = round(block_ms * SAMPLE_RATE_HZ / 1000)
         for paced, (analysis, cls) in itertools.product((False, True), engines.items()):
@@ -279,7 +285,7 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
             rows.append(
                 {
                     "runner": "paced" if paced else "unpaced",
-                    "analysis": analysis,  # batched per window (the engine) or per block (before)
+                    "analysis": analysis,  # MotionEngine(analysis=...), or per block (before)
                     "threads": args.threads,
                     "block_ms": 1e3 * block / SAMPLE_RATE_HZ,
                     "audio_s": run["audio_s"],

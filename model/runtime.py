@@ -729,6 +729,8 @@ class TimeSeries:
 # Per-stage compute: features (MFCC), vad, the model's four graphs, shaping (the idle stage and
 # the frame levels it reads) and face_live (visemes, blinks, gaze).
 STAGES = ("features", "vad", "translator", "decoder", "gp", "face", "shaping", "face_live")
+# MotionEngine(analysis=...): when the audio analyses run (its docstring).
+ANALYSIS_MODES = ("window", "early")
 
 
 def _vad_lag(cfg: MfccConfig, window_samples: int) -> int:
@@ -767,6 +769,12 @@ class MotionEngine:
     temperature: 0 = argmax decoding; > 0 samples from softmax(logits / temperature), over the
     ``top_k`` largest logits when given; ``seed`` seeds the sampler (PCG64).
     clock: the monotonic clock used for ``origin_s`` when ``push`` gets no ``arrival_s``.
+    analysis: when the audio analyses (MFCC, VAD, levels, the face's audio) run. "window" (the
+    default): once per code window, at the push that completes it (the least CPU: one warm pass
+    per 133 ms, but that push runs the window's analyses before the model);
+    "early": also at the push before that one, so that the push completing the window analyses
+    only its own block before the model runs (its frames leave sooner, for one more pass per
+    window). The frames are the same either way. README, "Performance", has the numbers.
     timer: the clock of the per-stage compute times (``stage_s``, ``window_s``, ``stats()``);
     ``time.perf_counter`` (wall) by default, ``time.thread_time`` to leave out the time other
     processes take from this thread on a busy machine (benchmarks/engine_bench.py).
@@ -798,7 +806,11 @@ class MotionEngine:
         vad=True,
         idle=True,
         expressiveness: float = 1.0,
+        analysis: str = "window",
     ) -> None:
+        if analysis not in ANALYSIS_MODES:
+            raise InputError(f"analysis must be one of {ANALYSIS_MODES}, got {analysis!r}")
+        self.analysis = analysis
         self.runner = runner
         self.meta = meta = runner.meta
         self.speaker = resolve_speaker(meta, speaker)
@@ -892,6 +904,10 @@ class MotionEngine:
         # The VAD's frames are never fewer than the MFCC's (its lag), so the window is complete
         # when its last MFCC frame is: until then nothing else is computed.
         if self._received < self._window_due:
+            if self.analysis == "early" and self._received + k >= self._window_due:
+                # the next block of this size completes the window: analyse what is here now,
+                # so that that push has only its own samples to analyse before the model
+                self._consume(self._analyse_pending(), origin, limit=None)  # fills, never steps
             return []
         out = self._consume(self._analyse_pending(), origin, limit=None)
         self._window_due = self._next_window_due()

@@ -516,6 +516,25 @@ def test_engine_analyses_the_audio_once_per_window_from_its_own_copy(onnx_runner
     assert len(engine.stage_s["features"].values) <= windows + 1 < x.shape[0] // 320
     assert len(engine.stage_s["vad"].values) <= windows + 1
     assert engine.stats()["samples"] == x.shape[0]
+    # analysis="early" also analyses at the push before a window completes: the same frames,
+    # and the push that completes a window analyses only its own block
+    early = MotionEngine(onnx_runner, analysis="early")
+    got, passes = [], []
+    for i in range(0, x.shape[0], 320):
+        before = early._pending_len
+        out = early.push(x[i : i + 320])
+        if out:
+            passes.append(before)
+        got += out
+    got += early.flush()
+    assert len(got) == len(want)
+    for f, g in zip(want, got):
+        for k in ("poses", "trans", "expressions", "speech_prob", "visemes", "blink", "mouth_open"):
+            np.testing.assert_array_equal(getattr(g, k), getattr(f, k), err_msg=f"early, frame {f.index} {k}")
+    assert passes and max(passes) == 0  # nothing left over from earlier blocks at a window
+    assert windows + 1 < len(early.stage_s["features"].values) <= 2 * windows + 1
+    with pytest.raises(InputError, match="analysis"):
+        MotionEngine(onnx_runner, analysis="sometimes")
 
 
 @pytest.fixture(scope="module")
