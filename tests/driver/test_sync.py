@@ -388,3 +388,59 @@ def test_stream_states_its_delay_presents_the_viewer_at_due_and_fast_is_unchange
     assert "--delay-ms needs real-time pacing" in capsys.readouterr().err
     assert main([*base, "--delay-ms", "off", "--play"]) == 2
     assert "--play needs a playback delay" in capsys.readouterr().err
+
+
+def _ws_arrivals(port: int, stop: threading.Event, out: list) -> None:
+    """A WebSocket client (binary frames): the arrival time of every frame it receives."""
+    from websockets.sync.client import connect
+
+    deadline = time.monotonic() + 30
+    while not stop.is_set() and time.monotonic() < deadline:
+        try:
+            ws = connect(f"ws://127.0.0.1:{port}/?format=binary", open_timeout=1)
+        except OSError:
+            time.sleep(0.05)
+            continue
+        with ws:
+            while not stop.is_set():
+                try:
+                    msg = ws.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                except Exception:
+                    return
+                if isinstance(msg, bytes):
+                    out.append(time.monotonic())
+        return
+
+
+@pytest.mark.parametrize("delay", ["auto", "off"])
+def test_a_websocket_client_gets_frames_one_by_one_not_a_window_at_once(tiny, tmp_path, delay):
+    """What an avatar app sees: with the constant latency the frames come 33 ms apart; presented
+    on arrival (--delay-ms off) they come 4 at a time, one window per 133 ms."""
+    import socket
+
+    from speechact.driver.cli import main
+    from tests.conftest import TAKE1
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    got: list[float] = []
+    stop = threading.Event()
+    client = threading.Thread(target=_ws_arrivals, args=(port, stop, got), daemon=True)
+    client.start()
+    argv = ["stream", "--audio", str(TAKE1.with_suffix(".wav")), "--model", str(tiny.model_dir)]
+    argv += ["--duration", "3", "--quiet", "--ws", f"127.0.0.1:{port}", "--delay-ms", delay]
+    try:
+        assert main(argv) == 0
+    finally:
+        stop.set()
+        client.join(5)
+    gaps = np.diff(got)
+    assert gaps.shape[0] >= 40, gaps.shape
+    bunched = float(np.mean(gaps < 0.25 * FRAME_S))  # under 8 ms apart: the same burst
+    if delay == "auto":
+        assert bunched < 0.25, (bunched, np.round(gaps * 1e3))
+    else:
+        assert bunched > 0.5, (bunched, np.round(gaps * 1e3))  # the test can tell the two apart
