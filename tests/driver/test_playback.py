@@ -7,10 +7,11 @@ ADC time PortAudio gives, as ``MicAudioSource`` does), and cross-correlation fin
 
 Tolerance, derived: the playback fills 10 ms output buffers (OUTPUT_BLOCK_S) at positions
 taken from PortAudio's DAC time, so one buffer of error is possible; the recorder's timeline
-comes from its 10 ms blocks' ADC times (their median), so another block; and 5 ms for
-the null sink's rendering granularity and PulseAudio's latency reports. 25 ms in all, below
-the device's output latency (50-60 ms measured here), so a playback that ignored the output
-latency fails.
+comes from its 10 ms blocks' ADC times (the median of the 11 around each sample), so another
+block; and 5 ms for the null sink's rendering granularity and PulseAudio's latency reports.
+25 ms in all, below the device's output latency (about 100 ms at Playback's default setting),
+so a playback that ignored the output latency fails. On a busy machine the device may run dry
+(an underrun the playback counts): then most pieces, not all, must be on time.
 """
 
 from __future__ import annotations
@@ -64,9 +65,10 @@ class _Recorder:
         except BaseException as e:  # reported by stop()
             self.error = e
 
-    def stop(self) -> tuple[np.ndarray, float]:
-        """(samples, monotonic time of sample 0): the median over blocks of what each block's
-        time says (robust to a late callback's outliers; both clocks run in real time)."""
+    def stop(self) -> tuple[np.ndarray, np.ndarray]:
+        """(samples, t_first): t_first[k] is the monotonic time of sample 0 that block k's own
+        ADC time implies (constant while the recording is contiguous; after audio lost in an
+        input overflow, the blocks that follow say so)."""
         self._stop.set()
         self._thread.join(timeout=5)
         self.src.close()
@@ -78,10 +80,7 @@ class _Recorder:
         n = self.got[0][0].shape[0]
         ends = np.array([a for _, a in self.got])  # time of each block's last sample
         k = np.arange(ends.shape[0])
-        t_first = ends - ((k + 1) * n - 1) / SAMPLE_RATE_HZ
-        lo, mid, hi = np.percentile(t_first, [10, 50, 90])
-        assert hi - lo < REC_BLOCK_MS / 1000, (lo, mid, hi)  # contiguous, in real time
-        return x, float(mid)
+        return x, ends - ((k + 1) * n - 1) / SAMPLE_RATE_HZ
 
 
 def _play(speech: np.ndarray, pb: Playback) -> float:
@@ -96,20 +95,28 @@ def _play(speech: np.ndarray, pb: Playback) -> float:
     return t0 + 1 / SAMPLE_RATE_HZ  # block 0's last sample arrives at t0 + 320/16000
 
 
-def _segment_errors(recorded, rec_t0, speech, due0) -> list[tuple[float, float]]:
-    """(error s, normalised correlation peak) of each voiced SEGMENT_S piece of ``speech``: where
-    it was found in the recording (searched within SEARCH_S of its due time) minus its due time
+def _segment_errors(recorded, t_first, speech, due0) -> list[tuple[float, float]]:
+    """(error s, normalised correlation peak) of each voiced SEGMENT_S piece of ``speech``: when
+    it was found in the recording (searched within SEARCH_S of its due time; the time of a
+    recorded sample from its own and neighbouring blocks' ADC times) minus when it was due
     (due0: when sample 0 should have been played)."""
     from scipy.signal import correlate
+
+    rec_block = recorded.shape[0] // t_first.shape[0]
+
+    def time_of(index: int) -> float:
+        b = min(index // rec_block, t_first.shape[0] - 1)
+        return float(np.median(t_first[max(0, b - 5) : b + 6])) + index / SAMPLE_RATE_HZ
 
     seg_n, search = round(SEGMENT_S * SAMPLE_RATE_HZ), round(SEARCH_S * SAMPLE_RATE_HZ)
     pieces = [(i, speech[i : i + seg_n]) for i in range(0, speech.shape[0] - seg_n + 1, seg_n)]
     rms = np.array([np.sqrt(np.mean(p**2)) for _, p in pieces])
+    t0 = float(np.median(t_first))
     out = []
     for (i, piece), r in zip(pieces, rms):
         if r < 0.3 * np.median(rms):
             continue  # a pause: nothing to find
-        expect = round((due0 - rec_t0) * SAMPLE_RATE_HZ) + i  # its due position in the recording
+        expect = round((due0 - t0) * SAMPLE_RATE_HZ) + i  # about its due position in the recording
         lo = max(0, expect - search)
         window = recorded[lo : expect + seg_n + search]
         if window.shape[0] < seg_n:
@@ -119,7 +126,7 @@ def _segment_errors(recorded, rec_t0, speech, due0) -> list[tuple[float, float]]
         k = int(np.argmax(np.abs(c)))
         seg = window[k : k + seg_n]
         peak = float(np.abs(c[k]) / np.sqrt(np.sum(piece**2) * np.sum(seg**2) + 1e-20))
-        out.append(((lo + k - expect) / SAMPLE_RATE_HZ, peak))
+        out.append((time_of(lo + k) - (due0 + i / SAMPLE_RATE_HZ), peak))
     return out
 
 
@@ -136,9 +143,9 @@ def test_speech_leaves_the_speaker_at_arrival_plus_delay(speaker, rate_hz):
     finally:
         pb.close()
         time.sleep(0.1)
-        recorded, rec_t0 = rec.stop()
+        recorded, t_first = rec.stop()
     st = pb.stats()
-    segs = _segment_errors(recorded, rec_t0, speech, sample0_arrival + delay_s)
+    segs = _segment_errors(recorded, t_first, speech, sample0_arrival + delay_s)
     good = [e for e, peak in segs if peak > 0.9 and abs(e) < TOLERANCE_S]
     errors_ms = [round(e * 1e3, 1) for e, _ in segs]
     peaks = [round(p, 2) for _, p in segs]
