@@ -38,7 +38,10 @@ Rows (``"runner"``):
   ``analysis``: ``window`` is the engine analysing the audio once per code window (its
   default), ``early`` also at the push before the window completes (lower latency), ``per_block``
   the baseline before issue #11's batching (every block analysed as it arrives;
-  --no-paced-baseline skips it).
+  --no-paced-baseline skips it). One more paced row (``beside_loop_ms`` > 0, --beside-loop-ms)
+  runs the default engine beside a 100 Hz Python thread busy that long per tick, as a robot's
+  control loop would be: its wall ``rtf`` then holds the waits for the GIL (onnxruntime releases
+  it in every call), its ``process_cpu_rtf`` the loop's own CPU.
   Window, lookahead and block sizes come from the model's metadata (``model.json``).
 
 ``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
@@ -47,6 +50,7 @@ fewer RetNet layers); each row names the translator (audio encoder, onset, layer
     python benchmarks/engine_bench.py [--models small paper] [--minutes 60] [--block-ms 20]
         [--threads 1] [--baseline-s 60] [--lengths-s 10 30 60 120 300]
         [--rows onnx torch regrow paced] [--paced-s 30] [--paced-block-ms 20 10]
+        [--no-paced-baseline] [--beside-loop-ms 1]
         [--model-dir DIR]   (an exported model instead of random weights, e.g. the bundled one;
                              rows onnx and paced only)
 """
@@ -61,6 +65,7 @@ import os
 import platform
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -221,6 +226,32 @@ class PerBlockAnalysis(MotionEngine):
         return out
 
 
+class PythonLoop:
+    """A 100 Hz thread doing ``busy_ms`` of pure-Python work per tick (a control loop, a sink):
+    it competes with the engine for the GIL, which onnxruntime releases in every call."""
+
+    def __init__(self, busy_ms: float) -> None:
+        self.busy_s = busy_ms / 1e3
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < self.busy_s:
+                pass
+
+    def __enter__(self) -> PythonLoop:
+        if self.busy_s > 0:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+
+
 def stream_paced(engine: MotionEngine, audio: LoopedAudio, seconds: float, paced: bool) -> dict:
     """Push ``seconds`` of audio, paced in real time or not; per-push compute (wall and this
     thread's CPU time, which a busy machine's other processes do not inflate) and latency."""
@@ -268,50 +299,58 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
         "window": functools.partial(MotionEngine, analysis="window"),
         "per_block": PerBlockAnalysis,
     }
-    for block_ms in args.paced_block_ms:
-        block = round(block_ms * SAMPLE_RATE_HZ / 1000)
-        for paced, (analysis, cls) in itertools.product((False, True), engines.items()):
-            if analysis == "per_block" and not args.paced_baseline:
-                continue
-            warm = cls(runner)  # first session runs are slow: warm up on a throw-away engine
-            stream_paced(warm, LoopedAudio(speech, block), 2.0, paced=False)
-            engine = cls(runner, timer=time.thread_time)  # stages in CPU time: robust to load
+    configs = [
+        (block_ms, paced, analysis, 0.0)
+        for block_ms in args.paced_block_ms
+        for paced, analysis in itertools.product((False, True), engines)
+        if analysis != "per_block" or args.paced_baseline
+    ]
+    if args.beside_loop_ms:  # the default engine, paced, beside a Python thread (GIL)
+        configs.append((args.paced_block_ms[0], True, "window", args.beside_loop_ms))
+    for block_ms, paced, analysis, beside_ms in configs:
+        block, cls = round(block_ms * SAMPLE_RATE_HZ / 1000), engines[analysis]
+        warm = cls(runner)  # first session runs are slow: warm up on a throw-away engine
+        stream_paced(warm, LoopedAudio(speech, block), 2.0, paced=False)
+        engine = cls(runner, timer=time.thread_time)  # stages in CPU time: robust to load
+        with PythonLoop(beside_ms):
             run = stream_paced(engine, LoopedAudio(speech, block), args.paced_s, paced=paced)
-            windows = len(engine.window_s.values)
-            totals = {k: float(sum(v.values)) for k, v in engine.stage_s.items()}
-            push_total, cpu_total = float(run["push_s"].sum()), float(run["cpu_s"].sum())
-            per_window = {k: 1e3 * v / max(1, windows) for k, v in totals.items()}
-            per_window["engine_other"] = 1e3 * (cpu_total - sum(totals.values())) / max(1, windows)
-            rows.append(
-                {
-                    "runner": "paced" if paced else "unpaced",
-                    "analysis": analysis,  # MotionEngine(analysis=...), or per block (before)
-                    "threads": args.threads,
-                    "block_ms": 1e3 * block / SAMPLE_RATE_HZ,
-                    "audio_s": run["audio_s"],
-                    "windows": windows,
-                    "rtf": push_total / run["audio_s"],
-                    "cpu_rtf": float(run["cpu_s"].sum()) / run["audio_s"],
-                    "process_cpu_rtf": run["process_cpu_s"] / run["audio_s"],
-                    "stage_cpu_ms_per_window": per_window,
-                    "stage_rtf": {k: v / window_ms for k, v in per_window.items()},
-                    "push_ms": pct(run["push_s"]),
-                    # pushes that completed a window (the model ran) and the others (buffering)
-                    "window_push_ms": pct(run["push_s"][run["stepped"]]),
-                    "other_push_ms": pct(run["push_s"][~run["stepped"]]),
-                    "step_ms": pct(np.frombuffer(engine.window_s.values, np.float64)),
-                    "latency_ms": pct(run["latency_s"]),
-                    "late_blocks": run["late_blocks"],
-                    "algorithmic_latency_ms": {
-                        "window": window_ms,
-                        "mfcc_lookahead": 1e3 * lookahead_samples(meta.features) / SAMPLE_RATE_HZ,
-                        "block": 1e3 * block / SAMPLE_RATE_HZ,
-                        "model_lookahead": 1e3 * meta.lookahead_s,
-                    },
-                    # the speaking probability trails the audio by this (0 with the centred MFCC)
-                    "vad_lag_ms": engine.stats()["vad_lag_ms"],
-                }
-            )
+        windows = len(engine.window_s.values)
+        totals = {k: float(sum(v.values)) for k, v in engine.stage_s.items()}
+        push_total, cpu_total = float(run["push_s"].sum()), float(run["cpu_s"].sum())
+        per_window = {k: 1e3 * v / max(1, windows) for k, v in totals.items()}
+        per_window["engine_other"] = 1e3 * (cpu_total - sum(totals.values())) / max(1, windows)
+        rows.append(
+            {
+                "runner": "paced" if paced else "unpaced",
+                "analysis": analysis,  # MotionEngine(analysis=...), or per block (before)
+                # a 100 Hz Python thread busy this long per tick beside the engine (0: none)
+                "beside_loop_ms": beside_ms,
+                "threads": args.threads,
+                "block_ms": 1e3 * block / SAMPLE_RATE_HZ,
+                "audio_s": run["audio_s"],
+                "windows": windows,
+                "rtf": push_total / run["audio_s"],
+                "cpu_rtf": float(run["cpu_s"].sum()) / run["audio_s"],
+                "process_cpu_rtf": run["process_cpu_s"] / run["audio_s"],
+                "stage_cpu_ms_per_window": per_window,
+                "stage_rtf": {k: v / window_ms for k, v in per_window.items()},
+                "push_ms": pct(run["push_s"]),
+                # pushes that completed a window (the model ran) and the others (buffering)
+                "window_push_ms": pct(run["push_s"][run["stepped"]]),
+                "other_push_ms": pct(run["push_s"][~run["stepped"]]),
+                "step_ms": pct(np.frombuffer(engine.window_s.values, np.float64)),
+                "latency_ms": pct(run["latency_s"]),
+                "late_blocks": run["late_blocks"],
+                "algorithmic_latency_ms": {
+                    "window": window_ms,
+                    "mfcc_lookahead": 1e3 * lookahead_samples(meta.features) / SAMPLE_RATE_HZ,
+                    "block": 1e3 * block / SAMPLE_RATE_HZ,
+                    "model_lookahead": 1e3 * meta.lookahead_s,
+                },
+                # the speaking probability trails the audio by this (0 with the centred MFCC)
+                "vad_lag_ms": engine.stats()["vad_lag_ms"],
+            }
+        )
     return rows
 
 
@@ -416,6 +455,12 @@ def main() -> None:
         dest="paced_baseline",
         action="store_false",
         help="skip the per-block analysis baseline rows",
+    )
+    p.add_argument(
+        "--beside-loop-ms",
+        type=float,
+        default=1.0,
+        help="one more paced row with a 100 Hz Python thread busy this long per tick (0: none)",
     )
     p.add_argument("--work-dir", help="keep the random checkpoints and exports here")
     p.add_argument("--no-progress", action="store_true")
