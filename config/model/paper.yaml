@@ -10,8 +10,8 @@
 points:
   num_surface: 256          # + 52 keypoints = 308 hybrid points per frame
   body_model: mannequin-x   # or a path to SMPLX_NEUTRAL.npz
-features:                   # MfccConfig defaults (speechact.model.features), except:
-  framing: causal           # window ends at the end of its motion frame: 17 ms lookahead, not 64
+features: {}                # MfccConfig defaults (speechact.model.features): centred, as SpeechAct's
+                            # torchaudio MFCC; `framing: causal` saves 47 ms of latency (see the README)
 vqvae:
   num_codes: 2048
   code_dim: 512

@@ -2,8 +2,8 @@
 points:
   num_surface: 64           # + 52 keypoints = 116 hybrid points per frame
   body_model: mannequin-x
-features:
-  framing: causal           # window ends at the end of its motion frame: 17 ms lookahead, not 64
+features: {}                # centred MFCC (64 ms lookahead); `framing: causal` (17 ms) made the
+                            # bundled recipe's wrists jerkier in 3 seeds: model/assets/MODEL_CARD.md
 vqvae:
   num_codes: 256
   code_dim: 64

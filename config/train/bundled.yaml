@@ -2,9 +2,9 @@
 # sizes on the two real BEAT2 takes (speaker 2 "scott", 124 s; the last 20 % of each take held
 # out), shorter than `small` so that it trains in under an hour on a 2-core CPU, with a higher
 # learning rate to make up for the fewer steps. Reproduce with: bash scripts/train_bundled.sh DATA_DIR
-# The model sizes now use the causal MFCC framing (config/model/small.yaml); the shipped model was
-# trained with the centred one (`features: {framing: centered}`): a causal retrain was measured and
-# not shipped (model/assets/MODEL_CARD.md, "Causal-MFCC retrain").
+# Centred MFCC features (config/model/small.yaml). The same recipe with `framing: causal` (47 ms
+# less latency) was trained with three seeds and not shipped: wrist acceleration 1.70-1.96x real
+# against 1.48-1.58x (model/assets/MODEL_CARD.md, "Causal-MFCC retrain").
 model: small
 seed: 0
 data:
