@@ -11,6 +11,7 @@ import types
 import numpy as np
 import pytest
 
+import speechact.driver.sinks.ws  # noqa: F401  (imported outside capsys: see below)
 from speechact.driver import sync
 from speechact.driver.stream import SinkFailed, exit_status, run_stream
 from speechact.model import features as feat
@@ -355,6 +356,9 @@ def tiny(tmp_path_factory):
 
 
 def test_stream_states_its_delay_presents_the_viewer_at_due_and_fast_is_unchanged(tiny, tmp_path, capsys):
+    # WebSocketSink's default ``announce`` stream is sys.stderr as it was when driver/sinks/ws.py
+    # was first imported: imported inside this capsys test it would keep capsys's stream, closed
+    # after the test, and a later sink would fail to print (hence the import at the top).
     import json
 
     from speechact.driver.cli import main
