@@ -283,6 +283,9 @@ class SafetyConfig:
     ease_speed_fraction: float = 0.3
     shutdown_timeout_s: float = 4.0
     neutral_tolerance_rad: float = 0.02
+    # The robot's self-collision model (``retarget_robot.collision.CollisionModel``), built from
+    # the description's optional ``collision:`` section; None: no guard. Not a ``safety:`` key.
+    collision: object = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         w = "safety"
@@ -494,7 +497,17 @@ class Robot:
         return Robot(self.name, tuple(buses), self.joints, self.safety, self.path)
 
 
-TOP_KEYS = ("name", "description", "calibration", "models", "buses", "safety", "defaults", "joints")
+TOP_KEYS = (
+    "name",
+    "description",
+    "calibration",
+    "models",
+    "buses",
+    "safety",
+    "collision",
+    "defaults",
+    "joints",
+)
 JOINT_KEYS = tuple(_allowed(JointConfig))
 DEFAULT_KEYS = tuple(
     k for k in JOINT_KEYS if k not in ("name", "id", "source", "reply_id", "homing_offset_ticks")
@@ -600,7 +613,7 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         buses.append(BusConfig(name=str(bname), **kw))
 
     safety_raw = raw.get("safety") or {}
-    _check_keys("safety", safety_raw, _allowed(SafetyConfig))
+    _check_keys("safety", safety_raw, [k for k in _allowed(SafetyConfig) if k != "collision"])
     safety = SafetyConfig(**safety_raw)
 
     defaults = raw.get("defaults") or {}
@@ -653,7 +666,18 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         if not cal.is_absolute() and path is not None:
             cal = Path(path).parent / cal
         robot = apply_lerobot_calibration(robot, cal)
-    return robot
+    return with_collision_model(robot, raw.get("collision"))
+
+
+def with_collision_model(robot: Robot, raw=None) -> Robot:
+    """``robot`` with its self-collision model (``retarget_robot.collision``) in ``safety.collision``,
+    from the ``collision:`` mapping ``raw`` (None: the defaults; ``enabled: false``: no guard)."""
+    from dataclasses import replace
+
+    from speechact.retarget_robot.collision import CollisionModel
+
+    model = CollisionModel.from_robot(robot, raw)
+    return replace(robot, safety=replace(robot.safety, collision=model if model.enabled else None))
 
 
 def _as_int(where: str, key: str, value) -> int:

@@ -426,6 +426,8 @@ class Supervisor:
         self.safety = safety
         self.follow_trajectory = follow_trajectory  # False: targets taken as standing still (benchmarks)
         self.filter = SafetyFilter(limits, dt_s)
+        self.guard = self._make_guard(getattr(safety, "collision", None))
+        self.self_collisions_avoided = 0  # ticks whose command the self-collision guard shortened
         self.timeline = Timeline(len(limits))
         self.phase = WAITING
         self._phase_start_s = 0.0
@@ -439,6 +441,35 @@ class Supervisor:
         self.phase_counts = {p: 0 for p in PHASES}
         self.clamps_by_cause = {name: 0 for name in CAUSES.values()}
         self.clamps_by_phase = {p: 0 for p in CLAMP_PHASES}
+
+    def _make_guard(self, model):
+        """The self-collision guard of these joints (None without a model, or none to check)."""
+        if model is None or not model.enabled or not set(self.limits.names) <= set(model.joint_names):
+            return None
+        from speechact.retarget_robot.collision import CollisionGuard
+
+        guard = CollisionGuard(model, self.limits.names)
+        return guard if guard.active else None
+
+    def _step(self, target, speed_scale=1.0, velocity=None, acceleration=None) -> np.ndarray:
+        """One filter step, then the self-collision guard (``retarget_robot.collision``): a step
+        that would bring two links closer than the margin is shortened (between braking and the
+        filter's step, so every limit still holds) and the filter continues from the command sent."""
+        f = self.filter
+        q0, v0 = f.q, f.v
+        cmd = f.step(target, speed_scale, velocity, acceleration)
+        if self.guard is None:
+            return cmd
+        lim = self.limits
+        safe, acted = self.guard.apply(
+            q0, v0, cmd, lim.max_acceleration_rad_s2, f.dt_s, lim.min_rad, lim.max_rad
+        )
+        if acted:
+            self.self_collisions_avoided += 1
+            f.q = safe.copy()
+            f.v = (safe - q0) / f.dt_s
+            return safe.copy()
+        return cmd
 
     @property
     def late_frames(self) -> int:
@@ -508,9 +539,9 @@ class Supervisor:
         self.phase_counts[self.phase] += 1
 
         if self.phase == WAITING:
-            return self.filter.step(self.filter.q, 1.0)
+            return self._step(self.filter.q, 1.0)
         if self.phase in (WATCHDOG, SHUTDOWN):
-            cmd = self.filter.step(lim.neutral_rad, frac)
+            cmd = self._step(lim.neutral_rad, frac)
             self._count_clamps("ease", self.filter.hard_cause)
             if self.phase == SHUTDOWN:
                 still = np.abs(self.filter.v) < s.neutral_tolerance_rad / max(self.filter.dt_s, 1e-3)
@@ -522,7 +553,7 @@ class Supervisor:
                     self._set_phase(DONE, now_s)
             return cmd
         if self.phase == DONE:
-            return self.filter.step(self.filter.q, frac)
+            return self._step(self.filter.q, frac)
 
         sampled = self.timeline.sample_motion(now_s, self.filter.dt_s)
         assert sampled is not None  # RAMP and TRACK begin with a frame
@@ -543,13 +574,13 @@ class Supervisor:
             rate = min_jerk_rate(x) / self._ramp_s if x < 1.0 else 0.0
             if self.follow_trajectory:
                 velocity = rate * (safe_live - self._ramp_from) + a * live_v
-                cmd = self.filter.step(target, 1.0, velocity, a * live_a)
+                cmd = self._step(target, 1.0, velocity, a * live_a)
             else:
-                cmd = self.filter.step(target, 1.0)
+                cmd = self._step(target, 1.0)
             self._count_clamps("ramp", np.where(nonfinite, 0, self.filter.cause))
             if a >= 1.0:
                 self._set_phase(TRACK, now_s)
             return cmd
-        cmd = self.filter.step(live, 1.0, live_v, live_a)
+        cmd = self._step(live, 1.0, live_v, live_a)
         self.clamped += self._count_clamps("tracking", np.where(nonfinite, 0, self.filter.cause))
         return cmd

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -75,7 +77,10 @@ def test_filter_holds_last_safe_target_on_nan_and_inf():
 
 
 def test_out_of_range_targets_are_clamped_and_counted():
-    sup = Supervisor(LIMITS, ROBOT.safety, DT)
+    # the filter's clamping alone: every joint at its far limit brings the right hand within the
+    # self-collision margin of the torso, where the guard stops short (tests/retarget_robot/
+    # test_collision.py::test_far_limits_are_stopped_short_by_the_guard)
+    sup = Supervisor(LIMITS, dataclasses.replace(ROBOT.safety, collision=None), DT)
     sup.start(LIMITS.neutral_rad, 0.0)
     t = 0.0
     far = LIMITS.max_rad + 5.0

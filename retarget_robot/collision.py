@@ -1,0 +1,478 @@
+"""Self-collision guard: a capsule model of the robot's links, checked every control tick (NumPy).
+
+Links. The description has no link geometry of its own; its joints' sources fix the kinematic
+chain (the same facts the browser viewer draws, ``driver.sinks.viewer_scene.robot_links``):
+
+- ``torso`` (fixed): a vertical spine capsule from the pelvis to the neck base and a horizontal
+  chest capsule below the shoulders;
+- ``head`` (when the robot has neck joints, ``rotation: [Neck, Head]``): a neck capsule and a head
+  capsule turning about the neck base in the source's Euler order;
+- per arm with ``direction`` joints: ``{l,r}_upper_arm``, ``{l,r}_forearm`` and ``{l,r}_hand``,
+  with the axes of ``retarget_robot.retarget.arm_rotation``
+  (``R_upper = Rx(-pitch) Rz(roll) Ry(yaw)``, forearm ``R_upper Rx(-elbow)``; the right arm is the
+  mirror image) and the hand turned by the wrist's ``rotation`` joints (axes as the viewer's).
+
+Frame: origin at the neck base (the top of the torso), x = the robot's left, y = up, z = forward
+(the SMPL-X axes). Shoulders at (+-shoulder_half, -SHOULDER_BELOW_NECK_M, 0) as in the viewer.
+Each joint's angle is the command mapped back to its source angle,
+``(command - offset_rad) / (sign * scale)``. Sizes default to the SMPL-X rest skeleton's
+(segment lengths) with radii in proportion; the YAML ``collision:`` section overrides them.
+
+Pairs: every pair of links that are not parent and child (torso-head, torso-upper arm,
+upper arm-forearm and forearm-hand are joined, so not checked), minus the description's
+``ignore`` pairs.
+
+Guard (``CollisionGuard.apply``), after the safety filter's step from (q, v) to (q1, v1):
+a candidate command is *clear* when every checked pair is at least ``margin_m`` apart at the
+candidate and along its stopping path (the positions reached braking every joint by its
+acceleration limit from the candidate's velocity: where it would come to rest if braked from
+the next tick on). The filter's command is kept when clear. Otherwise the guard commands the
+largest fraction s of the step from the braking command qb (braking every joint from v by its
+acceleration limit) toward q1 that is clear (s in {7/8, ..., 1/8, 0}); s = 0 is braking, which
+stays clear whenever the last command was (its stopping path is the rest of the last one's).
+Position, velocity and acceleration limits: q_s = qb + s (q1 - qb) lies between two commands
+that obey every per-joint box limit of the filter (inside [min, max], |v| <= v_max,
+|v - v_prev| <= a dt), so it obeys them too; the filter continues from (q_s, (q_s - q) / dt)
+on the next tick. A command is never made to jump: the guard only picks a point between
+braking and the filter's step. Where the last command itself was not clear (the servos
+started, or were resynced, in a colliding pose), the filter's step is kept when it does not
+come closer than the last command was, else the candidate with the most clearance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from speechact.model.errors import InputError
+
+SHOULDER_BELOW_NECK_M = 0.04  # the viewer's shoulder height below the neck base
+DEFAULT_MARGIN_M = 0.02
+STOP_SAMPLES = 10  # points of a stopping path checked (its end included)
+FRACTIONS = np.array([7 / 8, 3 / 4, 5 / 8, 1 / 2, 3 / 8, 1 / 4, 1 / 8, 0.0])
+ARM_QUANTITIES = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
+SIDES = {"left": "l", "right": "r"}
+MIRROR = np.array([-1.0, 1.0, 1.0])
+_MM = np.outer(MIRROR, MIRROR)  # M R M = R * _MM for M = diag(-1, 1, 1)
+
+# The YAML section: section key -> allowed keys (all lengths in metres).
+LINK_KEYS = {
+    "torso": ("width_m", "depth_m", "height_m"),
+    "head": ("radius_m", "neck_m", "neck_radius_m", "forward_m"),
+    "upper_arm": ("length_m", "radius_m"),
+    "forearm": ("length_m", "radius_m"),
+    "hand": ("length_m", "radius_m"),
+}
+TOP_KEYS = ("enabled", "margin_m", "shoulder_width_m", "ignore", *LINK_KEYS)
+
+
+@lru_cache(maxsize=1)
+def rest_dimensions() -> dict[str, float]:
+    """Default sizes (m) from the bundled body's rest skeleton (the viewer's lengths)."""
+    from speechact.model.body import layout
+    from speechact.model.body.skeleton import default_skeleton
+
+    r = default_skeleton().rest_joints_m
+    j = layout.JOINT_INDEX
+
+    def d(a, b):
+        return float(np.linalg.norm(r[j[a]] - r[j[b]]))
+
+    half = abs(float(r[j["L_Shoulder"], 0] - r[j["R_Shoulder"], 0])) / 2
+    return {
+        "shoulder_width_m": 2 * half,
+        "torso.width_m": 1.6 * half,  # the chest, between the shoulder joints
+        "torso.depth_m": 1.1 * half,  # the spine capsule's diameter
+        "torso.height_m": float(r[j["Neck"], 1] - r[j["Pelvis"], 1]),
+        "head.radius_m": 0.5 * d("Neck", "Head"),
+        "head.neck_m": d("Neck", "Head"),  # neck base to the head's centre
+        "head.neck_radius_m": 0.03,
+        "head.forward_m": 0.01,
+        "upper_arm.length_m": d("L_Shoulder", "L_Elbow"),
+        "upper_arm.radius_m": 0.035,
+        "forearm.length_m": d("L_Elbow", "L_Wrist"),
+        "forearm.radius_m": 0.035,
+        "hand.length_m": d("L_Wrist", "L_Middle1") * 1.6,
+        "hand.radius_m": 0.035,
+    }
+
+
+def _num(where: str, key: str, value, *, nonneg: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{where}: key {key!r} must be a number (metres), got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or (v < 0 if nonneg else v <= 0):
+        raise InputError(
+            f"{where}: key {key!r} must be {'>= 0' if nonneg else '> 0'} and finite, got {value!r}"
+        )
+    return v
+
+
+def _rotate_vec(chain, src: np.ndarray, v: np.ndarray, *, mirror: bool = False) -> np.ndarray:
+    """(K, 3): R_1 R_2 ... R_m v for the chain's revolute joints [(joint index, axis 0/1/2)]
+    at angles src[:, index]. mirror: conjugated by M = diag(-1, 1, 1) (M R M v)."""
+    k = src.shape[0]
+    out = np.empty((k, 3))
+    out[:] = v
+    for i, axis in reversed(chain):
+        a = src[:, i]
+        c, s = np.cos(a), np.sin(a)
+        j, l = [(1, 2), (2, 0), (0, 1)][axis]
+        x, y = out[:, j].copy(), out[:, l].copy()
+        if mirror and axis != 0:  # M R_axis(a) M = R_axis(-a) for the y and z axes
+            s = -s
+        out[:, j] = c * x - s * y
+        out[:, l] = s * x + c * y
+    return out
+
+
+def segment_distances(p1, q1, p2, q2) -> np.ndarray:
+    """Closest distances between segments p1-q1 and p2-q2 (arrays (..., 3) -> (...))."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = np.maximum(np.einsum("...i,...i->...", d1, d1), 1e-12)
+    e = np.maximum(np.einsum("...i,...i->...", d2, d2), 1e-12)
+    b = np.einsum("...i,...i->...", d1, d2)
+    c = np.einsum("...i,...i->...", d1, r)
+    f = np.einsum("...i,...i->...", d2, r)
+    denom = a * e - b * b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(denom > 1e-12 * a * e, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+    t = (b * s + f) / e
+    s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
+    t = np.clip(t, 0.0, 1.0)
+    gap = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
+    return np.sqrt(np.einsum("...i,...i->...", gap, gap))
+
+
+@dataclass(frozen=True)
+class Capsule:
+    link: str
+    frame: str  # torso, head, {l,r}_upper_arm, {l,r}_forearm, {l,r}_hand
+    a: tuple[float, float, float]  # end points in the frame (m)
+    b: tuple[float, float, float]
+    radius: float
+
+
+PARENT = {"head": "torso", "l_upper_arm": "torso", "r_upper_arm": "torso"}
+for _s in ("l", "r"):
+    PARENT[f"{_s}_forearm"] = f"{_s}_upper_arm"
+    PARENT[f"{_s}_hand"] = f"{_s}_forearm"
+
+
+class CollisionModel:
+    """The capsules of one robot and its forward kinematics (see the module docstring).
+
+    Built by ``from_robot(robot, raw)`` (``raw``: the YAML ``collision:`` mapping or None).
+    ``clearance(q)`` gives, per configuration (rows of q, servo rad in the robot's joint order),
+    the smallest surface distance over the checked pairs (negative: overlapping).
+    """
+
+    def __init__(self, robot, raw: dict | None = None) -> None:
+        from speechact.retarget_robot.description import DirectionSource, RotationSource
+
+        w = "collision"
+        raw = {} if raw is None else raw
+        if not isinstance(raw, dict):
+            raise InputError(f"{w}: expected a mapping, got {raw!r}")
+        for k in raw:
+            if k not in TOP_KEYS:
+                raise InputError(f"{w}: unknown key {k!r}; allowed: {sorted(TOP_KEYS)}")
+        enabled = raw.get("enabled", True)
+        if not isinstance(enabled, bool):
+            raise InputError(f"{w}: key 'enabled' must be true or false, got {enabled!r}")
+        self.enabled = enabled
+        self.margin_m = _num(w, "margin_m", raw.get("margin_m", DEFAULT_MARGIN_M), nonneg=True)
+        dims = dict(rest_dimensions())
+        if "shoulder_width_m" in raw:
+            dims["shoulder_width_m"] = _num(w, "shoulder_width_m", raw["shoulder_width_m"])
+        for link, keys in LINK_KEYS.items():
+            sub = raw.get(link)
+            if sub is None:
+                continue
+            if not isinstance(sub, dict):
+                raise InputError(f"{w}: key {link!r} must be a mapping of {list(keys)}, got {sub!r}")
+            for k, v in sub.items():
+                if k not in keys:
+                    raise InputError(f"{w}: {link}: unknown key {k!r}; allowed: {sorted(keys)}")
+                dims[f"{link}.{k}"] = _num(f"{w}: {link}", k, v, nonneg=k == "forward_m")
+        self.dims = dims
+        self.joint_names = robot.joint_names
+        self.neutral_rad = np.array([j.neutral_rad for j in robot.joints])
+        n = len(robot.joints)
+        self._gain = np.array([1.0 / (j.sign * j.scale) for j in robot.joints])
+        self._offset = np.array([j.offset_rad for j in robot.joints])
+
+        # The chain, as the viewer builds it.
+        arms: dict[str, dict[str, int]] = {}
+        groups: dict[tuple[str, ...], list[tuple[int, object]]] = {}
+        for i, j in enumerate(robot.joints):
+            if isinstance(j.source, DirectionSource):
+                arms.setdefault(j.source.arm, {})[j.source.quantity] = i
+            elif isinstance(j.source, RotationSource):
+                groups.setdefault(j.source.joints, []).append((i, j.source))
+
+        def ordered(items):  # revolute joints in the source's Euler order (stable in YAML order)
+            return [(i, "XYZ".index(src.axis)) for i, src in sorted(items, key=lambda t: t[1].component)]
+
+        self._head = None
+        self._arms: dict[str, dict] = {}
+        used: set[int] = set()
+        for chain, items in groups.items():
+            if chain[0] in ("Neck", "Head"):
+                self._head = ordered(items)
+                used.update(i for i, _ in items)
+        for arm, q in arms.items():
+            s = SIDES[arm]
+            wrist = ordered(groups.get(("L_Wrist",) if arm == "left" else ("R_Wrist",), []))
+            self._arms[s] = {
+                "idx": [q.get(k, -1) for k in ARM_QUANTITIES],
+                "wrist": wrist,
+            }
+            used.update(q.values())
+            used.update(i for i, _ in wrist)
+        self.moving_joints = tuple(sorted(used))
+        self.n = n
+
+        half = dims["shoulder_width_m"] / 2
+        self._shoulder = np.array([half, -SHOULDER_BELOW_NECK_M, 0.0])
+        caps: list[Capsule] = []
+        tw, td, th = dims["torso.width_m"], dims["torso.depth_m"], dims["torso.height_m"]
+        rs = td / 2
+        caps.append(Capsule("torso", "torso", (0.0, -th + rs, 0.0), (0.0, -rs, 0.0), rs))
+        rc = 0.6 * rs  # the chest: as wide as the shoulders allow, thinner than the spine
+        chest_y = -SHOULDER_BELOW_NECK_M - rc
+        caps.append(
+            Capsule("torso", "torso", (-(tw / 2 - rc), chest_y, 0.0), (tw / 2 - rc, chest_y, 0.0), rc)
+        )
+        if self._head is not None:
+            hr, hn, nr, fw = (dims[f"head.{k}"] for k in ("radius_m", "neck_m", "neck_radius_m", "forward_m"))
+            caps.append(Capsule("head", "head", (0.0, 0.0, 0.0), (0.0, max(hn - hr, 1e-3), 0.0), nr))
+            caps.append(Capsule("head", "head", (0.0, hn - 0.25 * hr, fw), (0.0, hn + 0.25 * hr, fw), hr))
+        for s in self._arms:
+            lu, lf, lh = dims["upper_arm.length_m"], dims["forearm.length_m"], dims["hand.length_m"]
+            ru, rf, rh = dims["upper_arm.radius_m"], dims["forearm.radius_m"], dims["hand.radius_m"]
+            caps.append(Capsule(f"{s}_upper_arm", f"{s}_upper_arm", (0, 0, 0), (0, -lu, 0), ru))
+            caps.append(Capsule(f"{s}_forearm", f"{s}_forearm", (0, 0, 0), (0, -lf, 0), rf))
+            caps.append(Capsule(f"{s}_hand", f"{s}_hand", (0, 0, 0), (0, -max(lh - rh, 1e-3), 0), rh))
+        self.capsules = tuple(caps)
+        self.links = tuple(dict.fromkeys(c.link for c in caps))
+
+        ignore = raw.get("ignore", [])
+        if not isinstance(ignore, list):
+            raise InputError(f"{w}: key 'ignore' must be a list of [link, link] pairs, got {ignore!r}")
+        ignored: set[frozenset] = set()
+        for pair in ignore:
+            if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
+                raise InputError(f"{w}: key 'ignore': each entry must be [link, link], got {pair!r}")
+            for x in pair:
+                if x not in self.links:
+                    raise InputError(
+                        f"{w}: key 'ignore': link {x!r} is not in this robot; links: {list(self.links)}"
+                    )
+            if pair[0] == pair[1] or PARENT.get(pair[0]) == pair[1] or PARENT.get(pair[1]) == pair[0]:
+                raise InputError(f"{w}: key 'ignore': {pair} are joined links (never checked)")
+            ignored.add(frozenset(pair))
+        pi, pj, names = [], [], []
+        for a in range(len(caps)):
+            for b in range(a + 1, len(caps)):
+                la, lb = caps[a].link, caps[b].link
+                if la == lb or PARENT.get(la) == lb or PARENT.get(lb) == la or frozenset((la, lb)) in ignored:
+                    continue
+                pi.append(a)
+                pj.append(b)
+                names.append((la, lb))
+        self._pi, self._pj = np.array(pi, dtype=int), np.array(pj, dtype=int)
+        self.pair_links = tuple(names)
+        self.link_pairs = tuple(dict.fromkeys(names))
+        self._radii = np.array([c.radius for c in caps])
+        self._rsum = self._radii[self._pi] + self._radii[self._pj]
+        self._frames = [c.frame for c in caps]
+        self._local = np.array([[c.a, c.b] for c in caps], dtype=np.float64)  # (C, 2, 3)
+        self._frame_caps: dict[str, np.ndarray] = {}
+        for k, f in enumerate(self._frames):
+            self._frame_caps.setdefault(f, []).append(k)
+        self._frame_caps = {f: np.array(v) for f, v in self._frame_caps.items()}
+        self._fixed_pts = np.zeros((len(caps), 2, 3))
+        for c in self._frame_caps["torso"]:
+            self._fixed_pts[c] = self._local[c]
+        self._head_caps = list(self._frame_caps.get("head", []))
+        self._arm_sides = tuple(self._arms)
+        self._arm_idx = np.array(
+            [[i if i >= 0 else n for i in self._arms[s]["idx"]] for s in self._arm_sides], dtype=int
+        ).reshape(-1, 4)
+        self._arm_caps = [
+            tuple(int(self._frame_caps[f"{s}_{x}"][0]) for x in ("upper_arm", "forearm", "hand"))
+            for s in self._arm_sides
+        ]
+        self._lu, self._lf = dims["upper_arm.length_m"], dims["forearm.length_m"]
+        self._lh = max(dims["hand.length_m"] - dims["hand.radius_m"], 1e-3)
+
+    @classmethod
+    def from_robot(cls, robot, raw: dict | None = None) -> CollisionModel:
+        model = cls(robot, raw)
+        if model.enabled and len(model.link_pairs):
+            c, pair = model.clearance_detail(np.array([[j.neutral_rad for j in robot.joints]]))
+            if c[0] < model.margin_m:
+                raise InputError(
+                    f"collision: the neutral pose brings {pair[0]} and {pair[1]} within {c[0]:.3f} m "
+                    f"(margin_m {model.margin_m}): shrink their radii, change neutral_rad or ignore the pair"
+                )
+        return model
+
+    # ----------------------------------------------------------------- kinematics
+    def capsule_points(self, q: np.ndarray) -> np.ndarray:
+        """(K, C, 2, 3) capsule end points (m, the torso frame) for configurations q (K, n).
+
+        Closed-form columns of the rotations (a few dozen array operations for every link of
+        every configuration at once: this runs several times a control tick)."""
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        k = q.shape[0]
+        src = np.zeros((k, self.n + 1))  # the last column: 0 for a missing arm joint
+        src[:, : self.n] = (q - self._offset) * self._gain
+        pts = np.empty((k, len(self.capsules), 2, 3))
+        pts[:] = self._fixed_pts  # fixed capsules (the torso); the others are overwritten
+        if self._head is not None:
+            ey = _rotate_vec(self._head, src, np.array([0.0, 1.0, 0.0]))
+            ez = _rotate_vec(self._head, src, np.array([0.0, 0.0, 1.0]))
+            for c in self._head_caps:
+                loc = self._local[c]  # (2, 3): points (0, y, z)
+                pts[:, c] = loc[None, :, 1, None] * ey[:, None, :] + loc[None, :, 2, None] * ez[:, None, :]
+        if self._arm_sides:
+            ang = src[:, self._arm_idx]  # (K, A, 4): pitch, roll, yaw, elbow
+            cs, sn = np.cos(ang), np.sin(ang)
+            cp, cr, cy, ce = (cs[..., i] for i in range(4))
+            sp, sr, sy, se = (sn[..., i] for i in range(4))
+            ex = np.stack([cr * cy, cp * sr * cy - sp * sy, -sp * sr * cy - cp * sy], axis=-1)
+            eyu = np.stack([-sr, cp * cr, -sp * cr], axis=-1)
+            ezu = np.stack([cr * sy, cp * sr * sy + sp * cy, -sp * sr * sy + cp * cy], axis=-1)
+            ce, se = ce[..., None], se[..., None]
+            eyf = ce * eyu - se * ezu
+            ezf = se * eyu + ce * ezu
+            elbow = self._shoulder - self._lu * eyu  # (K, A, 3), the left arm's frame
+            wrist = elbow - self._lf * eyf
+            for a, s in enumerate(self._arm_sides):
+                wr = self._arms[s]["wrist"]
+                if wr:
+                    w = _rotate_vec(wr, src, np.array([0.0, 1.0, 0.0]), mirror=s == "r")
+                    hand = w[:, 0:1] * ex[:, a] + w[:, 1:2] * eyf[:, a] + w[:, 2:3] * ezf[:, a]
+                else:
+                    hand = eyf[:, a]
+                tip = wrist[:, a] - self._lh * hand
+                m = MIRROR if s == "r" else 1.0
+                cu, cf, ch = self._arm_caps[a]
+                pts[:, cu, 0], pts[:, cu, 1] = self._shoulder * m, elbow[:, a] * m
+                pts[:, cf, 0], pts[:, cf, 1] = elbow[:, a] * m, wrist[:, a] * m
+                pts[:, ch, 0], pts[:, ch, 1] = wrist[:, a] * m, tip * m
+        return pts
+
+    def pair_distances(self, q: np.ndarray) -> np.ndarray:
+        """(K, P) surface distances of the checked capsule pairs (negative: overlapping)."""
+        pts = self.capsule_points(q)
+        a, b = pts[:, self._pi], pts[:, self._pj]
+        return segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - self._rsum
+
+    def clearance(self, q: np.ndarray) -> np.ndarray:
+        """(K,) the smallest surface distance over the checked pairs (inf when none)."""
+        q = np.atleast_2d(q)
+        if not len(self._pi):
+            return np.full(q.shape[0], np.inf)
+        return self.pair_distances(q).min(axis=1)
+
+    def clearance_detail(self, q: np.ndarray) -> tuple[np.ndarray, tuple[str, str]]:
+        """(clearance (K,), the closest pair of the first configuration)."""
+        d = self.pair_distances(np.atleast_2d(q))
+        return d.min(axis=1), self.pair_links[int(np.argmin(d[0]))]
+
+
+class CollisionGuard:
+    """The guard of one bus: its joints (``names``, a subset of the robot's) in its order.
+
+    Joints of the robot that are not on this bus are held at their neutral angle in the model,
+    and pairs of links moved by such joints are not checked (one bus cannot see another bus's
+    commands): ``skipped_pairs`` names them.
+    """
+
+    def __init__(self, model: CollisionModel, names: tuple[str, ...]) -> None:
+        self.model = model
+        self.margin = model.margin_m
+        pos = {n: i for i, n in enumerate(model.joint_names)}
+        self._map = np.array([pos[n] for n in names], dtype=int)
+        self._full = model.neutral_rad.copy()
+        mine = set(self._map.tolist())
+        foreign = [i for i in model.moving_joints if i not in mine]
+        self.skipped_pairs: tuple[tuple[str, str], ...] = ()
+        self._keep = np.ones(len(model._pi), dtype=bool)
+        if foreign:
+            moved = _links_moved_by(model, set(foreign))
+            keep = [not (la in moved or lb in moved) for la, lb in model.pair_links]
+            self._keep = np.array(keep, dtype=bool)
+            self.skipped_pairs = tuple(dict.fromkeys(p for p, k in zip(model.pair_links, keep) if not k))
+        self.active = bool(self._keep.any())
+        self.avoided = 0  # ticks whose command the guard shortened or braked
+        self.min_clearance_m = math.inf  # over the commands sent while the guard was active
+
+    def clearance(self, q_bus: np.ndarray) -> np.ndarray:
+        """(K,) clearance of bus configurations (K, n_bus)."""
+        q_bus = np.atleast_2d(q_bus)
+        full = np.repeat(self._full[None], q_bus.shape[0], axis=0)
+        full[:, self._map] = q_bus
+        d = self.model.pair_distances(full)[:, self._keep]
+        return d.min(axis=1)
+
+    def _paths(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, dt: float, lo, hi) -> np.ndarray:
+        """(B, S, n) each candidate (B, n) and STOP_SAMPLES - 1 points of its stopping path."""
+        steps = np.abs(v) / (a * dt)  # (B, n)
+        m = int(np.ceil(np.max(steps))) if steps.size else 0
+        if m <= 0:
+            return q[:, None, :]
+        k = np.arange(1, m + 1)
+        speed = np.maximum(np.abs(v)[:, None, :] - k[None, :, None] * (a * dt), 0.0)  # (B, m, n)
+        path = q[:, None, :] + np.sign(v)[:, None, :] * np.cumsum(speed, axis=1) * dt
+        path = np.minimum(np.maximum(path, lo), hi)
+        take = np.unique(np.linspace(0, m - 1, min(m, STOP_SAMPLES - 1)).round().astype(int))
+        return np.concatenate([q[:, None, :], path[:, take]], axis=1)
+
+    def apply(self, q0, v0, q1, a_max, dt, lo, hi) -> tuple[np.ndarray, bool]:
+        """(command, acted): the filter's step q0 -> q1 (q0's velocity v0), kept or shortened."""
+        if not self.active:
+            return q1, False
+        v1 = (q1 - q0) / dt
+        p1 = self._paths(q1[None], v1[None], a_max, dt, lo, hi)
+        c1 = self.clearance(p1[0]).min()
+        if c1 >= self.margin:
+            return q1, False
+        c_now = self.clearance(q0[None])[0]
+        if c_now < self.margin and c1 >= c_now:  # already too close: moving out (or no deeper) is fine
+            return q1, False
+        vb = np.sign(v0) * np.maximum(np.abs(v0) - a_max * dt, 0.0)
+        qb = np.minimum(np.maximum(q0 + vb * dt, lo), hi)
+        cands = qb[None] + FRACTIONS[:, None] * (q1 - qb)[None]  # (B, n)
+        paths = self._paths(cands, (cands - q0) / dt, a_max, dt, lo, hi)  # (B, S, n)
+        b, s, n = paths.shape
+        c = self.clearance(paths.reshape(b * s, n)).reshape(b, s).min(axis=1)
+        ok = np.nonzero(c >= self.margin)[0]
+        if len(ok):
+            pick = int(ok[0])  # the largest fraction that is clear
+        else:  # nothing is clear (the last command was not): the most clearance
+            pick = int(np.argmax(c))
+            if c1 > c[pick]:
+                return q1, False
+        return cands[pick], True
+
+
+def _links_moved_by(model: CollisionModel, joints: set[int]) -> set[str]:
+    moved: set[str] = set()
+    if model._head is not None and any(i in joints for i, _ in model._head):
+        moved.add("head")
+    for s, arm in model._arms.items():
+        idx = arm["idx"]
+        chain = [("upper_arm", idx[:3]), ("forearm", idx[3:]), ("hand", [i for i, _ in arm["wrist"]])]
+        hit = False
+        for name, js in chain:
+            hit = hit or any(i in joints for i in js)
+            if hit:
+                moved.add(f"{s}_{name}")
+    return moved
