@@ -20,8 +20,10 @@ Faults (``set_fault`` / ``vanish`` / ``restore``, or a ``FaultSchedule``): ``sil
 answering), ``mute`` (obeys every instruction, sends no status packet), ``overload`` /
 ``overheat`` (Hardware Error Status bits 5 / 2, torque shut down
 until a reboot after the fault clears), ``crc`` (corrupted status CRC), ``late`` (replies
-delayed by ``value`` ms), and the port vanishing and coming back (the pty closes and a new one
-appears behind the same path, like a USB adapter unplugged and replugged).
+delayed by ``value`` ms), ``reject`` (every Goal Position write refused with the data-limit
+error, as if its limit registers disagreed; the servo holds where it is), and the port
+vanishing and coming back (the pty closes and a new one appears behind the same path, like a
+USB adapter unplugged and replugged).
 
 The pty is reached through a stable symlink (``path``) so that reconnecting works like a udev
 ``/dev/serial/by-id`` name.
@@ -97,6 +99,7 @@ class SimServo:
     last_packet_s: float = 0.0
     faults: dict[str, float] = field(default_factory=dict)  # kind -> value (late: ms)
     goal_violations: int = 0  # goals outside the position limits that were rejected
+    goals_refused: int = 0  # goals not taken for any reason (limits, tripped watchdog, ``reject``)
     rebooted: int = 0
 
     def __post_init__(self) -> None:
@@ -165,10 +168,15 @@ class SimServo:
         for r in touched:
             if r.name == "goal_position":
                 if self.get("bus_watchdog") == -1:
+                    self.goals_refused += 1
                     return ERR_RANGE
                 g = value(r)
                 if not self.get("min_position_limit") <= g <= self.get("max_position_limit"):
                     self.goal_violations += 1
+                    self.goals_refused += 1
+                    return ERR_LIMIT
+                if "reject" in self.faults:
+                    self.goals_refused += 1
                     return ERR_LIMIT
             if r.name == "bus_watchdog":
                 v = value(r)

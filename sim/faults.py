@@ -10,6 +10,9 @@ the mock started; no ``@`` = from the start; no ``-END`` = until the end):
 - ``overheat:5@1``   hardware error: overheating (Dynamixel bit 2; Damiao state 0xB)
 - ``crc:2@3-3.5``    servo 2's replies arrive with a corrupted CRC (CAN: malformed replies)
 - ``late:4=25@1-2``  servo 4's replies arrive 25 ms late
+- ``reject:4@1-3``   servo 4 refuses every goal (Dynamixel: data-limit error, Feetech: the goal
+  is not taken, CAN: the command is ignored) and holds where it is, while it answers everything
+  else: the servo that does not follow, which a sync write (no status packet) cannot reveal
 - ``vanish@5-6``     the port vanishes (USB unplugged) and comes back (CAN: the bus goes silent)
 
 Without ``:ID`` a servo fault applies to every servo.
@@ -22,7 +25,7 @@ from dataclasses import dataclass
 
 from speechact.model.errors import InputError
 
-FAULT_KINDS = ("silent", "mute", "overload", "overheat", "crc", "late", "vanish")
+FAULT_KINDS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject", "vanish")
 
 
 @dataclass

@@ -25,7 +25,8 @@ enabled while it is set. Every status packet's error byte is the Status register
 Faults, as in ``sim.dxl_chain`` (``set_fault`` / ``vanish`` / ``restore``, or a
 ``FaultSchedule``): ``silent``, ``mute`` (obeys, never replies), ``overload`` (status bit 5),
 ``overheat`` (bit 2), ``crc`` (corrupted reply checksums), ``late`` (replies ``value`` ms late),
-the port vanishing and coming back.
+``reject`` (Goal Position writes are not taken, counted in ``goals_refused``: the servo holds
+where it is), the port vanishing and coming back.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class SimFeetechServo:
     last_packet_s: float = 0.0
     faults: dict[str, float] = field(default_factory=dict)
     goal_violations: int = 0
+    goals_refused: int = 0  # goal writes not taken (``reject``)
 
     def __post_init__(self) -> None:
         self.series: Series = SERIES[self.model.series]
@@ -129,6 +131,10 @@ class SimFeetechServo:
             a = address + k
             r = next((r for r in self.series.registers if r.address <= a < r.address + r.size), None)
             if r is None or r.access != "RW":
+                continue
+            if r.name == "goal_position" and "reject" in self.faults:
+                if a == r.address:
+                    self.goals_refused += 1
                 continue
             if a < self.series.eeprom_end and self.get("lock") != 0:
                 continue

@@ -15,7 +15,8 @@ Each motor behaves like mini-cheetah-style firmware (T-Motor / CubeMars AK, Dami
   timeout; Damiao reports state 0xD, communication lost) and needs an enter frame again.
 
 Faults (same spec as the Dynamixel chain, ``sim.faults``): ``silent`` (no replies),
-``mute`` (obeys every frame, replies are lost),
+``mute`` (obeys every frame, replies are lost), ``reject`` (hears commands, replies, keeps the
+last one it took),
 ``overheat`` / ``overload`` (Damiao states 0xB / 0xE, the motor disables and latches the error
 until a clear frame after the fault ends), ``crc`` (malformed replies: wrong length), ``late``
 (replies delayed by ``value`` ms), ``vanish`` (the whole bus goes quiet, as when the adapter or
@@ -61,7 +62,7 @@ from speechact.sim.faults import FaultSchedule
 MIT_CLEAR = bytes([0xFF] * 7 + [0xFB])
 STATE_DISABLED, STATE_ENABLED, STATE_COMM_LOST = 0x0, 0x1, 0xD
 FAULT_STATES = {"overheat": 0xB, "overload": 0xE}
-MOTOR_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late")
+MOTOR_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject")
 
 
 @dataclass
@@ -355,6 +356,9 @@ class MitMotorBank:
             return [self._reply(m)]  # a faulted motor ignores commands but reports its state
         if not m.enabled:
             return []
+        if "reject" in m.faults:
+            m.last_cmd_s = now  # it heard the command (no timeout) but does not take it
+            return [self._reply(m)]
         m.p_des, m.v_des, m.kp, m.kd, m.t_ff = unpack_mit_command(m.model, data)
         m.last_cmd_s = now
         m.commands += 1

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from speechact.sim.faults import FaultSchedule
 
-SERVO_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late")
+SERVO_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject")
 
 
 class PtyChain:

@@ -10,6 +10,7 @@ angle, 0 = centre), never ticks or CAN ids. Calls::
     bus.poll(now_s) -> [joint, ...] # maintenance: probe silent servos, reboot faulted ones,
                                     # reconnect a vanished port; returns joints that came back
                                     # away from their last command (to restart from present)
+    bus.suspect([joint, ...])       # these do not follow their goals: diagnose at the next poll
     bus.close()
 
 Faults that affect single servos never raise from ``read_positions`` / ``write_positions``:
@@ -223,6 +224,11 @@ class Bus(ABC):
     def poll(self, now_s: float) -> list[str]:
         """Maintenance between ticks; returns joints that recovered (resync them). Default: none."""
         return []
+
+    def suspect(self, joints: list[str]) -> None:
+        """The controller saw these joints not follow their goals (``not_following``): look at
+        them at the next ``poll`` (a driver that can ask the servo why; default: nothing)."""
+        return None
 
     def _reopen_for_torque_off(self) -> bool:
         """Before the last torque-off: one attempt, no waiting, to reopen a link that was lost

@@ -14,6 +14,16 @@ commands outside the joint limits that reached the bus, ``velocity_violations`` 
 ``acceleration_violations`` steps above the velocity and acceleration limits (the filter makes
 all three 0; joints restarted from their own position after a fault are not counted that tick).
 
+A servo that does not follow its goals (they are refused: a tripped Bus Watchdog, limit registers
+that disagree; torque lost without an error bit) is invisible to a sync write, which gets no
+status packet. The loop sees it in what it reads back: a joint more than ``FOLLOW_ERROR_RAD`` from
+its command that makes no progress toward it (less than ``FOLLOW_PROGRESS`` of that distance) for
+longer than its limits allow a following servo (``follow_time_s``: reach full speed, cover the
+gap, one read interval, ``FOLLOW_SLACK_S``) is reported once as a ``not_following`` fault (an
+operator message, counted in the faults and in ``not_following``) and handed to the bus to
+diagnose (``Bus.suspect``); it is reported again only after it followed in between. A slow or
+loaded servo is not flagged: it keeps closing the gap, and any progress restarts the wait.
+
 Shutdown never waits on replies that stopped: once the ease has begun, ``bus.poll`` (probing
 silent servos, reconnecting) is no longer called and only servos that still answer are read, so
 the ease runs at the control rate; torque-off then goes to every servo (``Bus.set_torque``) and
@@ -34,6 +44,11 @@ from speechact.retarget_robot.description import JointConfig, SafetyConfig
 from speechact.retarget_robot.safety import DONE, SHUTDOWN, JointLimits, Supervisor
 
 RATE_WINDOW_S = 1.0  # the status line's bus rate is measured over this last stretch
+# A servo this far from its command must be closing the gap (above the steady error of a servo
+# holding against gravity, a few degrees, and the lag of one that follows: it makes progress).
+FOLLOW_ERROR_RAD = 0.08
+FOLLOW_PROGRESS = 0.5  # moving this fraction of FOLLOW_ERROR_RAD toward the goal is progress
+FOLLOW_SLACK_S = 0.3  # the servo's own response, reply latency, a loaded host's late reads
 
 
 def _pct(values, q) -> float | None:
@@ -94,6 +109,16 @@ class BusController:
         self.started = False
         self._messages: deque = deque(maxlen=200)
         self._write_times: deque = deque(maxlen=4096)
+        n = len(self.names)
+        v, a = self.limits.max_velocity_rad_s, self.limits.max_acceleration_rad_s2
+        # the longest a following servo can stay FOLLOW_ERROR_RAD away without closing in
+        self.follow_time_s = v / a + FOLLOW_ERROR_RAD / v + self.read_every * self.period_s + FOLLOW_SLACK_S
+        self.not_following = 0  # episodes reported (each joint once until it follows again)
+        self._nf_since = np.full(n, np.nan)  # when the joint's present gap opened (or last closed in)
+        self._nf_from = np.zeros(n)  # its position then
+        self._nf_dir = np.zeros(n)  # the goal's side then
+        self._nf_flagged = np.zeros(n, dtype=bool)
+        self._nf_at = np.zeros(n)  # where a flagged joint was when it was flagged
 
     # --------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -224,6 +249,7 @@ class BusController:
                         if err:
                             with self._state_lock:
                                 self._tracking_rad.append(max(err))
+                        self._check_following(now, present, cmd)
                 tick += 1
                 if sup.phase == DONE:
                     # The commands are at neutral; let the servos get there before torque goes off.
@@ -302,6 +328,50 @@ class BusController:
             return 0.0
         return (len(recent) - 1) / (recent[-1] - recent[0]) if recent[-1] > recent[0] else 0.0
 
+    def _check_following(self, now: float, present: dict[str, float], cmd: np.ndarray) -> None:
+        """Flag joints that stay far from their command without closing in (module docstring)."""
+        since, start, side = self._nf_since, self._nf_from, self._nf_dir
+        suspects = []
+        for i, n in enumerate(self.names):
+            p = present.get(n)
+            if p is None:
+                continue  # silent: reported by the bus already
+            gap = cmd[i] - p
+            if abs(gap) <= FOLLOW_ERROR_RAD:
+                since[i] = np.nan
+                # flagged: back only once it moved (a command passing a stuck servo is no sign)
+                if self._nf_flagged[i] and abs(p - self._nf_at[i]) >= FOLLOW_PROGRESS * FOLLOW_ERROR_RAD:
+                    self._nf_flagged[i] = False
+                    self.bus.log.recovered(
+                        "following", n, f"joint {n!r} follows its goals again ({abs(gap):.3f} rad away)"
+                    )
+                continue
+            if np.isnan(since[i]) or (p - start[i]) * side[i] >= FOLLOW_PROGRESS * FOLLOW_ERROR_RAD:
+                since[i], start[i], side[i] = now, p, np.sign(gap)
+                continue
+            if not self._nf_flagged[i] and now - since[i] > self.follow_time_s[i]:
+                suspects.append((i, n, p, gap))
+        if not suspects:
+            return
+        health = self.bus.health()
+        flagged = []
+        for i, n, p, gap in suspects:
+            if health.get(n, "ok") != "ok":
+                continue  # a servo in a hardware-error state (torque off) is reported as that
+            self._nf_flagged[i] = True
+            self._nf_at[i] = p
+            self.not_following += 1
+            flagged.append(n)
+            self.bus.log.note(
+                "not_following",
+                n,
+                f"joint {n!r} does not follow its goals: at {p:+.3f} rad, goal {cmd[i]:+.3f} rad "
+                f"({abs(gap):.3f} rad away, no progress for {now - since[i]:.2f} s; a following servo "
+                f"closes in within {self.follow_time_s[i]:.2f} s): goals refused or torque lost?",
+            )
+        if flagged:
+            self.bus.suspect(flagged)
+
     def _settled(self, present: dict[str, float] | None) -> bool:
         """Every answering servo within the neutral tolerance of its neutral angle."""
         if not present:
@@ -320,6 +390,8 @@ class BusController:
         if idx:
             self.supervisor.resync(np.array(idx), np.array([present[self.names[i]] for i in idx]))
             self.resyncs += len(idx)
+            self._nf_since[idx] = np.nan  # its command restarts where it is
+            self._nf_at[idx] = np.inf  # and it counts as following again once it is close
         return idx
 
     # --------------------------------------------------------------- state
@@ -362,6 +434,8 @@ class BusController:
             "acceleration_violations": self.acceleration_violations,
             "resyncs": self.resyncs,
             "watchdog_trips": sup.watchdog_trips,
+            "not_following": self.not_following,
+            "not_following_now": [n for n, f in zip(self.names, self._nf_flagged) if f],
             "shutdown_timed_out": sup.shutdown_timed_out,
             "settle_timed_out": self.settle_timed_out,
             "deadline_misses": self.deadline_misses,

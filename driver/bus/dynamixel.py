@@ -20,6 +20,11 @@
   reconfigured (a tripped Bus Watchdog is cleared) and reported as recovered, so the controller
   resumes from their present positions. After ``reconnect_timeout_s`` without the port,
   ``poll`` raises ``BusDisconnected`` and the controller stops cleanly.
+- A tripped Bus Watchdog (the host went quiet past its period: a stalled interpreter) makes the
+  servos refuse every goal, which a sync write cannot see. After a quiet stretch of half the
+  period, and for joints the controller reports not following (``suspect``), ``poll`` reads the
+  register, reports a trip as a ``bus_watchdog`` fault, clears it and restarts those joints from
+  where they stopped.
 """
 
 from __future__ import annotations
@@ -63,6 +68,9 @@ ADDR = {name: r.address for name, r in BY_NAME.items()}
 POSITION_MODE = 3
 PROFILE_MARGIN = 1.25  # the servo's own profile is a backstop above the filter's limits
 REBOOT_SETTLE_S = 0.1
+# Read the Bus Watchdog after the wire was quiet this fraction of its period: a host stall that
+# long may have tripped it (the host's and the servos' clocks differ; a check costs one read each).
+WATCHDOG_CHECK_FRACTION = 0.5
 
 
 class LatencyPort(LatencyTimer, PortHandler):
@@ -102,6 +110,8 @@ class DynamixelBus(SerialServoBus):
     def __init__(self, cfg: BusConfig, joints: Sequence[JointConfig], **options) -> None:
         super().__init__(cfg, joints, **options)
         self._ph = PacketHandler(2.0)
+        self._suspects: set[str] = set()
+        self.stats["watchdog_trips"] = 0
 
     def _decode_present(self, s: _Servo, data: list[int]) -> float:
         return s.model.ticks_to_rad(int.from_bytes(bytes(data[:4]), "little", signed=True))
@@ -177,6 +187,7 @@ class DynamixelBus(SerialServoBus):
             if attempt:
                 self.stats["retries"] += 1
             out = fn(self._port, s.id, *args)
+            self._note_tx()
             result = out[-2] if len(out) == 3 else out[0]
             error = out[-1]
             if result == COMM_SUCCESS:
@@ -291,9 +302,72 @@ class DynamixelBus(SerialServoBus):
                 gsw.addParam(s.id, list((ticks & 0xFFFFFFFF).to_bytes(4, "little")))
             try:
                 gsw.txPacket()
+                self._note_tx()
                 self.stats["sync_writes"] += 1
             except IO_ERRORS as e:
                 self._lost(e)
+
+    # ----------------------------------------------------------------- the Bus Watchdog
+    def suspect(self, joints: list[str]) -> None:
+        with self._lock:
+            self._suspects.update(joints)
+
+    def poll(self, now_s: float) -> list[str]:
+        """The shared maintenance (``SerialServoBus.poll``), then the Bus Watchdog: after the
+        wire was quiet for ``WATCHDOG_CHECK_FRACTION`` of its period (a stalled host: a long
+        garbage collection, a slow sink), or for joints the controller saw not following, read
+        the servos' Bus Watchdog (98); a tripped one (-1) refuses every goal, silently in a sync
+        write: report it, clear it (0, then the period again) and restart those joints from
+        where they stopped."""
+        back = super().poll(now_s)
+        with self._lock:
+            if not self._connected or not self._torque_wanted or not self.cfg.bus_watchdog_ms:
+                self._suspects.clear()
+                return back
+            quiet = self._quiet_s()
+            stalled = quiet > WATCHDOG_CHECK_FRACTION * self.cfg.bus_watchdog_ms / 1000.0
+            check = [
+                s for s in self._servos.values() if s.state == "ok" and (stalled or s.name in self._suspects)
+            ]
+            self._suspects.clear()
+            if not check:
+                return back
+            try:
+                tripped = self._tripped_watchdogs(check)
+            except IO_ERRORS as e:
+                self._lost(e)
+                return back
+            if tripped:
+                names = [s.name for s in tripped]
+                self.stats["watchdog_trips"] += 1
+                self.log.note(
+                    "bus_watchdog",
+                    None,
+                    f"{self.port_name}: Bus Watchdog tripped on {len(tripped)} of {len(self._servos)} "
+                    f"servos ({', '.join(names)}; the wire was quiet up to {1e3 * quiet:.0f} ms, the "
+                    f"watchdog is {self.cfg.bus_watchdog_ms} ms): they refused every goal; cleared, "
+                    "restarting them from where they stopped",
+                )
+                back = back + [n for n in names if n not in back]
+            return back
+
+    def _tripped_watchdogs(self, servos: list[_Servo]) -> list[_Servo]:
+        """Read each servo's Bus Watchdog; clear and re-arm the tripped ones, which are returned."""
+        out = []
+        value = self.cfg.bus_watchdog_ms // BUS_WATCHDOG_UNIT_MS
+        for s in servos:
+            try:
+                if self._read(s, ADDR["bus_watchdog"], 1, "read bus watchdog", signed=True, tries=1) >= 0:
+                    continue
+                self._write1(s, ADDR["bus_watchdog"], 0, "clear bus watchdog")
+                self._write1(s, ADDR["bus_watchdog"], value, "set bus watchdog")
+            except (BusTimeout, CorruptReply):
+                continue  # a servo that stopped answering: the sync read marks it silent
+            except BusError as e:
+                self.log.fault(e)
+                continue
+            out.append(s)
+        return out
 
     def _torque_off_broadcast(self) -> None:
         self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, ADDR["torque_enable"], 0)

@@ -132,6 +132,8 @@ class SerialServoBus(Bus):
         self._sync_ids: tuple[int, ...] = ()
         self._gsr = None
         self._next_probe_any_s = 0.0
+        self._last_tx_s: float | None = None  # the last instruction packet sent (``_note_tx``)
+        self._tx_gap_s = 0.0  # the longest quiet stretch on the wire since it was last looked at
         self.stats = {"sync_writes": 0, "sync_reads": 0, "fallback_reads": 0, "retries": 0}
 
     # ----------------------------------------------------------------- protocol hooks
@@ -161,6 +163,21 @@ class SerialServoBus(Bus):
 
     def _torque_off_confirm(self, s: SerialServo) -> bool:
         raise NotImplementedError
+
+    def _note_tx(self) -> None:
+        """An instruction packet went out: every servo on the chain heard it (watchdog timers)."""
+        now = self._clock()
+        if self._last_tx_s is not None:
+            self._tx_gap_s = max(self._tx_gap_s, now - self._last_tx_s)
+        self._last_tx_s = now
+
+    def _quiet_s(self) -> float:
+        """The longest the wire was quiet since the last call (the current silence included)."""
+        gap = self._tx_gap_s
+        if self._last_tx_s is not None:
+            gap = max(gap, self._clock() - self._last_tx_s)
+        self._tx_gap_s = 0.0
+        return gap
 
     # ----------------------------------------------------------------- connection
     def _connect(self) -> None:
@@ -197,6 +214,7 @@ class SerialServoBus(Bus):
                 number, result, _err = self._ph.ping(self._port, s.id)
             except IndexError:  # scservo_sdk: a model-number reply shorter than two bytes
                 number, result = 0, self.comm_rx_corrupt
+            self._note_tx()
             if result == COMM_SUCCESS:
                 return int(number)
             if result == self.comm_rx_corrupt:
@@ -234,7 +252,9 @@ class SerialServoBus(Bus):
         out: dict[str, float] = {}
         self.stats["sync_reads"] += 1
         rest: list[SerialServo] = usable
-        if self._gsr.txPacket() == COMM_SUCCESS:
+        sent = self._gsr.txPacket()
+        self._note_tx()
+        if sent == COMM_SUCCESS:
             rest = []
             t_prev = self._clock()
             for k, s in enumerate(usable):

@@ -33,7 +33,9 @@ Without argparse (tests, the demo)::
 ``bus_writes``, ``bus_hz`` (the slowest bus), ``clamped`` (joint-commands changed by the safety
 filter while tracking), ``clamps`` ({by_cause: position/velocity/acceleration, by_phase:
 ramp/tracking/ease}, all buses; see ``retarget_robot.safety.Supervisor``), ``limit_violations``
-(commands outside the limits that reached a bus: always 0), ``faults`` (by kind, all buses),
+(commands outside the limits that reached a bus: always 0), ``faults`` (by kind, all buses;
+``not_following``: a servo that stayed far from its goals without closing in, see
+``driver.bus.control``; ``bus_watchdog``: a tripped Dynamixel Bus Watchdog, cleared),
 ``latency_ms`` {p50, p99} from ``MotionFrame.origin_s`` (or the frame's arrival at the sink when
 None) to the first bus write that plays that frame. Per bus, ``late_frames`` / ``starved_ticks``
 (frames after their due time, ticks that held for a late frame) and ``due_error_ms``.
@@ -63,6 +65,10 @@ MOCK_REPLY_TIMEOUT_MS = 15.0  # in-process virtual CAN: thread scheduling, not t
 # A reply from the in-process mock chain counts as late only past this: on a loaded 2-core host the
 # mock's thread is scheduled tens of ms late while nothing is wrong with the "servo".
 MOCK_LATE_MS = 30.0
+# Tries per transaction against the in-process mock (a real bus: 2). On a loaded host the mock's
+# thread can miss a 10 ms packet timeout twice in a row at start-up, and one unanswered
+# configuration write ends the start ("write operating_mode: no reply"); the servo is not at fault.
+MOCK_RETRIES = 4
 
 
 def add_arguments(p) -> None:
@@ -217,7 +223,7 @@ def build_buses(
                         joints,
                         port=chain.path,
                         latency_timer_ms=MOCK_LATENCY_TIMER_MS,
-                        **{"late_ms": MOCK_LATE_MS, **opts},
+                        **{"late_ms": MOCK_LATE_MS, "retries": MOCK_RETRIES, **opts},
                     )
                 else:
                     from speechact.sim.mit_motors import motors_for_robot
@@ -523,6 +529,7 @@ class RobotSink:
             "acceleration_violations": sum(s["acceleration_violations"] for s in per.values()),
             "late_frames": sum(s["late_frames"] for s in per.values()),
             "starved_ticks": sum(s["starved_ticks"] for s in per.values()),
+            "not_following": sum(s["not_following"] for s in per.values()),
             "retarget_ms": _pct_ms(retarget_s),
             "buses": per,
             "close_error": self.close_error,
@@ -543,6 +550,7 @@ class RobotSink:
             for j, h in s["health"].items()
             if h != "ok"
         ]
+        bad += [f"{j}=not_following" for s in per.values() for j in s["not_following_now"]]
         nf = sum(top["faults"].values())
         cause, phase = top["clamps"]["by_cause"], top["clamps"]["by_phase"]
         clamp = (
