@@ -51,7 +51,6 @@ from speechact.model.errors import InputError
 
 SHOULDER_BELOW_NECK_M = 0.04  # the viewer's shoulder height below the neck base
 DEFAULT_MARGIN_M = 0.02
-STOP_SAMPLES = 10  # points of a stopping path checked (its end included)
 FRACTIONS = np.array([7 / 8, 3 / 4, 5 / 8, 1 / 2, 3 / 8, 1 / 4, 1 / 8, 0.0])
 ARM_QUANTITIES = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
 SIDES = {"left": "l", "right": "r"}
@@ -309,6 +308,23 @@ class CollisionModel:
         ]
         self._lu, self._lf = dims["upper_arm.length_m"], dims["forearm.length_m"]
         self._lh = max(dims["hand.length_m"] - dims["hand.radius_m"], 1e-3)
+        # Per joint, how far (m) a capsule end point moves at most per radian of the command:
+        # its distance from the joint's pivot times |d source / d command|.
+        lever = np.zeros(n)
+        if self._head is not None:
+            reach = max(float(np.linalg.norm(self._local[c], axis=1).max()) for c in self._head_caps)
+            for i, _ in self._head:
+                lever[i] = reach
+        for s_ in self._arm_sides:
+            idx = self._arms[s_]["idx"]
+            for i in idx[:3]:
+                if i >= 0:
+                    lever[i] = self._lu + self._lf + self._lh
+            if idx[3] >= 0:
+                lever[idx[3]] = self._lf + self._lh
+            for i, _ in self._arms[s_]["wrist"]:
+                lever[i] = self._lh
+        self.lever_m = lever * np.abs(self._gain)
 
     @classmethod
     def from_robot(cls, robot, raw: dict | None = None) -> CollisionModel:
@@ -411,8 +427,11 @@ class CollisionGuard:
             self._keep = np.array(keep, dtype=bool)
             self.skipped_pairs = tuple(dict.fromkeys(p for p, k in zip(model.pair_links, keep) if not k))
         self.active = bool(self._keep.any())
-        self.avoided = 0  # ticks whose command the guard shortened or braked
-        self.min_clearance_m = math.inf  # over the commands sent while the guard was active
+        self._lever = model.lever_m[self._map]
+        self._ref_q = np.zeros(len(names))  # the last pose checked and its clearance
+        self._ref_c = -math.inf
+        self.skipped = 0  # ticks accepted by the distance bound alone (no kinematics)
+        self.checked = 0  # ticks that ran the kinematics
 
     def clearance(self, q_bus: np.ndarray) -> np.ndarray:
         """(K,) clearance of bus configurations (K, n_bus)."""
@@ -423,44 +442,65 @@ class CollisionGuard:
         return d.min(axis=1)
 
     def _paths(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, dt: float, lo, hi) -> np.ndarray:
-        """(B, S, n) each candidate (B, n) and STOP_SAMPLES - 1 points of its stopping path."""
+        """(B, 1 + m, n): each candidate (B, n) and every point of its stopping path (braking
+        each joint by a * dt per tick until it stands: m ticks). Every point, so that braking from
+        a clear command gives a command whose own path is the rest of that one (still clear)."""
         steps = np.abs(v) / (a * dt)  # (B, n)
-        m = int(np.ceil(np.max(steps))) if steps.size else 0
+        m = int(np.ceil(np.max(steps) - 1e-9)) if steps.size else 0
         if m <= 0:
             return q[:, None, :]
         k = np.arange(1, m + 1)
         speed = np.maximum(np.abs(v)[:, None, :] - k[None, :, None] * (a * dt), 0.0)  # (B, m, n)
         path = q[:, None, :] + np.sign(v)[:, None, :] * np.cumsum(speed, axis=1) * dt
         path = np.minimum(np.maximum(path, lo), hi)
-        take = np.unique(np.linspace(0, m - 1, min(m, STOP_SAMPLES - 1)).round().astype(int))
-        return np.concatenate([q[:, None, :], path[:, take]], axis=1)
+        return np.concatenate([q[:, None, :], path], axis=1)
 
     def apply(self, q0, v0, q1, a_max, dt, lo, hi) -> tuple[np.ndarray, bool]:
-        """(command, acted): the filter's step q0 -> q1 (q0's velocity v0), kept or shortened."""
+        """(command, acted): the filter's step q0 -> q1 (q0's velocity v0), kept or shortened.
+
+        Far from every collision no kinematics run: from the last pose checked (clearance c),
+        no capsule end point of q1 or of its stopping path is more than
+        ``sum(lever * (|q1 - q_ref| + v1^2 / (2 a)))`` away, so c minus that bound >= margin is
+        enough (``skipped`` counts those ticks)."""
         if not self.active:
             return q1, False
         v1 = (q1 - q0) / dt
-        p1 = self._paths(q1[None], v1[None], a_max, dt, lo, hi)
-        c1 = self.clearance(p1[0]).min()
-        if c1 >= self.margin:
+        travel = np.abs(q1 - self._ref_q) + v1 * v1 / (2.0 * a_max)
+        if self._ref_c - float(self._lever @ travel) >= self.margin:
+            self.skipped += 1
             return q1, False
-        c_now = self.clearance(q0[None])[0]
+        self.checked += 1
+        p1 = self._paths(q1[None], v1[None], a_max, dt, lo, hi)[0]
+        c_path = self.clearance(p1)
+        c1 = float(c_path.min())
+        if c1 >= self.margin:
+            self._set_ref(q1, c_path[0])
+            return q1, False
+        c_now = float(self.clearance(q0[None])[0])
         if c_now < self.margin and c1 >= c_now:  # already too close: moving out (or no deeper) is fine
+            self._set_ref(q1, c_path[0])
             return q1, False
         vb = np.sign(v0) * np.maximum(np.abs(v0) - a_max * dt, 0.0)
         qb = np.minimum(np.maximum(q0 + vb * dt, lo), hi)
         cands = qb[None] + FRACTIONS[:, None] * (q1 - qb)[None]  # (B, n)
         paths = self._paths(cands, (cands - q0) / dt, a_max, dt, lo, hi)  # (B, S, n)
         b, s, n = paths.shape
-        c = self.clearance(paths.reshape(b * s, n)).reshape(b, s).min(axis=1)
+        c_all = self.clearance(paths.reshape(b * s, n)).reshape(b, s)
+        c = c_all.min(axis=1)
         ok = np.nonzero(c >= self.margin)[0]
         if len(ok):
             pick = int(ok[0])  # the largest fraction that is clear
         else:  # nothing is clear (the last command was not): the most clearance
             pick = int(np.argmax(c))
             if c1 > c[pick]:
+                self._set_ref(q1, c_path[0])
                 return q1, False
+        self._set_ref(cands[pick], c_all[pick, 0])
         return cands[pick], True
+
+    def _set_ref(self, q: np.ndarray, c: float) -> None:
+        self._ref_q = q.copy()
+        self._ref_c = float(c)
 
 
 def _links_moved_by(model: CollisionModel, joints: set[int]) -> set[str]:
