@@ -130,6 +130,7 @@ class DynamixelBus(SerialServoBus):
         with self._lock:
             self._closed = False
             self._connect()
+            self._start_timeouts()
             self._reconnect.back()
             try:
                 missing = []

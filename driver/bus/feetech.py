@@ -128,6 +128,7 @@ class FeetechBus(SerialServoBus):
         with self._lock:
             self._closed = False
             self._connect()
+            self._start_timeouts()
             self._reconnect.back()
             try:
                 self._check_models()

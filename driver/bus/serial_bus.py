@@ -90,6 +90,7 @@ class SerialServoBus(Bus):
         baud: int | None = None,
         latency_timer_ms: float | None = None,
         retries: int = 2,
+        setup_latency_timer_ms: float | None = None,
         late_ms: float | None = None,
         probe_interval_s: float = 0.5,
         reconnect_interval_s: float = 0.25,
@@ -108,6 +109,13 @@ class SerialServoBus(Bus):
             latency_timer_ms if latency_timer_ms is not None else cfg.latency_timer_ms
         )
         self.retries = max(1, int(retries))
+        # The status timeout outside the control loop's run: from ``open()`` until the first
+        # ``poll`` (configuration, first read, torque on) and for the last torque-off's last round
+        # (``torque_off_rounds``); None = the
+        # run's. For the in-process mock, whose thread waits for the interpreter lock behind busy
+        # threads; a real bus keeps its timeouts.
+        self.setup_latency_timer_ms = setup_latency_timer_ms and float(setup_latency_timer_ms)
+        self._starting = False
         # A status arriving this long after the previous one counts as late (it still counts).
         self.late_s = (late_ms if late_ms is not None else self.latency_timer_ms + 5.0) / 1000.0
         self.probe_interval_s = probe_interval_s
@@ -163,6 +171,20 @@ class SerialServoBus(Bus):
 
     def _torque_off_confirm(self, s: SerialServo) -> bool:
         raise NotImplementedError
+
+    def _start_timeouts(self) -> None:
+        """From ``open()`` (after ``_connect``): the start-up status timeout until the first poll."""
+        self._starting = True
+        self._setup_timeouts()
+
+    def _setup_timeouts(self) -> None:
+        if self.setup_latency_timer_ms is not None and self._port is not None:
+            self._port.latency_timer_ms = self.setup_latency_timer_ms
+
+    def _run_timeouts(self) -> None:
+        self._starting = False
+        if self._port is not None:
+            self._port.latency_timer_ms = self.latency_timer_ms
 
     def _note_tx(self) -> None:
         """An instruction packet went out: every servo on the chain heard it (watchdog timers)."""
@@ -330,7 +352,10 @@ class SerialServoBus(Bus):
 
         left = servos
         try:
-            left = torque_off_rounds(servos, broadcast, self._torque_off_confirm)
+            # the last round with the setup timeout: a mute chain costs it once per servo
+            left = torque_off_rounds(
+                servos, broadcast, self._torque_off_confirm, before_last=self._setup_timeouts
+            )
         except IO_ERRORS as e:
             self._lost(e)
         return tuple(s.name for s in left)
@@ -340,6 +365,8 @@ class SerialServoBus(Bus):
         (never blocks long). Returns the joints that came back, for the controller to restart
         from their present positions (see each driver's ``_probe``)."""
         with self._lock:
+            if self._starting:
+                self._run_timeouts()  # the control loop runs: the run's timeouts from now on
             if not self._connected:
                 return self._try_reconnect(now_s)
             if now_s < self._next_probe_any_s:

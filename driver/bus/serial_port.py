@@ -62,12 +62,17 @@ def close_port(port) -> None:
         pass
 
 
-def torque_off_rounds(servos: list, broadcast, confirm, rounds: int = TORQUE_OFF_ROUNDS) -> list:
+def torque_off_rounds(
+    servos: list, broadcast, confirm, rounds: int = TORQUE_OFF_ROUNDS, before_last=None
+) -> list:
     """Torque-off rounds: ``broadcast()`` (no reply), then ``confirm(servo)`` for each unconfirmed
     servo (True when its reply came back); returns the servos that never confirmed. I/O errors
-    propagate to the caller (the port is gone)."""
+    propagate to the caller (the port is gone). ``before_last()``, if given, runs before the last
+    round (e.g. a longer status timeout for the servos still unconfirmed)."""
     left = list(servos)
-    for _ in range(rounds):
+    for k in range(rounds):
+        if before_last is not None and k == rounds - 1:
+            before_last()
         broadcast()
         left = [s for s in left if not confirm(s)]
         if not left:

@@ -69,6 +69,13 @@ MOCK_LATE_MS = 30.0
 # thread can miss a 10 ms packet timeout twice in a row at start-up, and one unanswered
 # configuration write ends the start ("write operating_mode: no reply"); the servo is not at fault.
 MOCK_RETRIES = 4
+# The status timeout at start-up (open, first read, torque on) against the in-process mock: each
+# transaction gives up the interpreter lock several times (write, select, read on both sides), and
+# behind a busy Python thread each hand-back can wait the 5 ms switch interval, so replies came
+# 10-18 ms late with one busy thread (measured; the run-time timeout is 2 x 4 + 2 = 10 ms).
+# 2 x 25 + 2 = 52 ms from open() to the first control tick and in the last round of the final
+# torque-off (whose confirmations missed too); the control loop's run keeps MOCK_LATENCY_TIMER_MS.
+MOCK_SETUP_LATENCY_TIMER_MS = 25.0
 
 
 def add_arguments(p) -> None:
@@ -223,7 +230,12 @@ def build_buses(
                         joints,
                         port=chain.path,
                         latency_timer_ms=MOCK_LATENCY_TIMER_MS,
-                        **{"late_ms": MOCK_LATE_MS, "retries": MOCK_RETRIES, **opts},
+                        **{
+                            "late_ms": MOCK_LATE_MS,
+                            "retries": MOCK_RETRIES,
+                            "setup_latency_timer_ms": MOCK_SETUP_LATENCY_TIMER_MS,
+                            **opts,
+                        },
                     )
                 else:
                     from speechact.sim.mit_motors import motors_for_robot

@@ -134,3 +134,17 @@ def test_reject_fault_refuses_goals_with_the_data_limit_error():
         s.faults["reject"] = 0.0
         assert s.write(116, (2200).to_bytes(4, "little")) == ERR_LIMIT
         assert s.get("goal_position") == 2100 and s.goals_refused == 1 and s.goal_violations == 0
+
+
+def test_servos_starting_outside_their_limits_get_only_goals_their_limit_registers_take():
+    """The start-up goal (the present position, clipped) and every goal after it are inside the
+    Min/Max Position Limit registers the driver wrote: none is refused, wherever the servos were."""
+    robot = load_robot(DXL)
+    initial = {j.name: (j.max_rad + 0.2 if k % 2 else j.min_rad - 0.2) for k, j in enumerate(robot.joints)}
+    stats, sink, chain, sampler, t0 = _stream(DXL, 1.5, initial=initial)
+    assert stats["limit_violations"] == 0 and stats["close_errors"] == []
+    for j in robot.joints:
+        s = chain.servos[j.id]
+        assert s.goal_violations == 0 and s.goals_refused == 0, j.name
+        lo, hi = s.get("min_position_limit"), s.get("max_position_limit")
+        assert j.min_rad - 1e-9 <= j.model.ticks_to_rad(lo) and j.model.ticks_to_rad(hi) <= j.max_rad + 1e-9
