@@ -55,7 +55,7 @@ FRACTIONS = np.array([7 / 8, 3 / 4, 5 / 8, 1 / 2, 3 / 8, 1 / 4, 1 / 8, 0.0])
 ARM_QUANTITIES = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
 SIDES = {"left": "l", "right": "r"}
 MIRROR = np.array([-1.0, 1.0, 1.0])
-_MM = np.outer(MIRROR, MIRROR)  # M R M = R * _MM for M = diag(-1, 1, 1)
+_EY, _EZ = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
 
 # The YAML section: section key -> allowed keys (all lengths in metres).
 LINK_KEYS = {
@@ -131,19 +131,24 @@ def _rotate_vec(chain, src: np.ndarray, v: np.ndarray, *, mirror: bool = False) 
 def segment_distances(p1, q1, p2, q2) -> np.ndarray:
     """Closest distances between segments p1-q1 and p2-q2 (arrays (..., 3) -> (...))."""
     d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a = np.maximum(np.einsum("...i,...i->...", d1, d1), 1e-12)
-    e = np.maximum(np.einsum("...i,...i->...", d2, d2), 1e-12)
-    b = np.einsum("...i,...i->...", d1, d2)
-    c = np.einsum("...i,...i->...", d1, r)
-    f = np.einsum("...i,...i->...", d2, r)
+    a = np.maximum((d1 * d1).sum(-1), 1e-12)
+    e = np.maximum((d2 * d2).sum(-1), 1e-12)
+    b = (d1 * d2).sum(-1)
+    c = (d1 * r).sum(-1)
+    f = (d2 * r).sum(-1)
     denom = a * e - b * b
+    lo, hi = 0.0, 1.0
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(denom > 1e-12 * a * e, np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        s = np.where(denom > 1e-12 * a * e, np.minimum(np.maximum((b * f - c * e) / denom, lo), hi), 0.0)
     t = (b * s + f) / e
-    s = np.where(t < 0.0, np.clip(-c / a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / a, 0.0, 1.0), s))
-    t = np.clip(t, 0.0, 1.0)
+    s = np.where(
+        t < 0.0,
+        np.minimum(np.maximum(-c / a, lo), hi),
+        np.where(t > 1.0, np.minimum(np.maximum((b - c) / a, lo), hi), s),
+    )
+    t = np.minimum(np.maximum(t, lo), hi)
     gap = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
-    return np.sqrt(np.einsum("...i,...i->...", gap, gap))
+    return np.sqrt((gap * gap).sum(-1))
 
 
 @dataclass(frozen=True)
@@ -306,6 +311,10 @@ class CollisionModel:
             tuple(int(self._frame_caps[f"{s}_{x}"][0]) for x in ("upper_arm", "forearm", "hand"))
             for s in self._arm_sides
         ]
+        self._arm_cap_flat = np.array([c for caps_ in self._arm_caps for c in caps_], dtype=int)
+        self._arm_mirror = np.array([MIRROR if s_ == "r" else np.ones(3) for s_ in self._arm_sides]).reshape(
+            1, -1, 1, 1, 3
+        )
         self._lu, self._lf = dims["upper_arm.length_m"], dims["forearm.length_m"]
         self._lh = max(dims["hand.length_m"] - dims["hand.radius_m"], 1e-3)
         # Per joint, how far (m) a capsule end point moves at most per radian of the command:
@@ -351,8 +360,8 @@ class CollisionModel:
         pts = np.empty((k, len(self.capsules), 2, 3))
         pts[:] = self._fixed_pts  # fixed capsules (the torso); the others are overwritten
         if self._head is not None:
-            ey = _rotate_vec(self._head, src, np.array([0.0, 1.0, 0.0]))
-            ez = _rotate_vec(self._head, src, np.array([0.0, 0.0, 1.0]))
+            ey = _rotate_vec(self._head, src, _EY)
+            ez = _rotate_vec(self._head, src, _EZ)
             for c in self._head_caps:
                 loc = self._local[c]  # (2, 3): points (0, y, z)
                 pts[:, c] = loc[None, :, 1, None] * ey[:, None, :] + loc[None, :, 2, None] * ez[:, None, :]
@@ -369,19 +378,19 @@ class CollisionModel:
             ezf = se * eyu + ce * ezu
             elbow = self._shoulder - self._lu * eyu  # (K, A, 3), the left arm's frame
             wrist = elbow - self._lf * eyf
+            hand = eyf.copy()
             for a, s in enumerate(self._arm_sides):
                 wr = self._arms[s]["wrist"]
                 if wr:
-                    w = _rotate_vec(wr, src, np.array([0.0, 1.0, 0.0]), mirror=s == "r")
-                    hand = w[:, 0:1] * ex[:, a] + w[:, 1:2] * eyf[:, a] + w[:, 2:3] * ezf[:, a]
-                else:
-                    hand = eyf[:, a]
-                tip = wrist[:, a] - self._lh * hand
-                m = MIRROR if s == "r" else 1.0
-                cu, cf, ch = self._arm_caps[a]
-                pts[:, cu, 0], pts[:, cu, 1] = self._shoulder * m, elbow[:, a] * m
-                pts[:, cf, 0], pts[:, cf, 1] = elbow[:, a] * m, wrist[:, a] * m
-                pts[:, ch, 0], pts[:, ch, 1] = wrist[:, a] * m, tip * m
+                    w = _rotate_vec(wr, src, _EY, mirror=s == "r")
+                    hand[:, a] = w[:, 0:1] * ex[:, a] + w[:, 1:2] * eyf[:, a] + w[:, 2:3] * ezf[:, a]
+            tip = wrist - self._lh * hand
+            shoulder = np.broadcast_to(self._shoulder, elbow.shape)
+            # (K, A, 3 capsules, 2 ends, 3), mirrored (x -> -x) for the right arm
+            arm = np.stack(
+                [np.stack([shoulder, elbow], 2), np.stack([elbow, wrist], 2), np.stack([wrist, tip], 2)], 2
+            )
+            pts[:, self._arm_cap_flat] = (arm * self._arm_mirror).reshape(k, -1, 2, 3)
         return pts
 
     def pair_distances(self, q: np.ndarray) -> np.ndarray:

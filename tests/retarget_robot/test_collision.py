@@ -344,35 +344,31 @@ def _take(path: Path) -> np.ndarray:
 @pytest.mark.parametrize("name", ROBOTS)
 def test_real_takes_command_no_collision(name):
     """Both BEAT2 takes through the retargeting, the filter and the guard, with due times 300 ms
-    after the frames (the live path): no command within the margin (so none colliding). Numbers
-    (ticks the guard acted on, and what the filter alone would have commanded) are printed."""
+    after the frames (the live path): no command within the margin (so none colliding), every
+    limit kept. The counts (how often the guard acts; what the filter alone would command) are
+    printed here and measured by benchmarks/collision_guard.py."""
     robot = load_robot(example_robot_path(name))
     m = robot.safety.collision
+    lim = JointLimits.from_joints(robot.joints)
+    dt = 1.0 / max(b.control_hz for b in robot.buses)
     for take in TAKES:
         poses = _take(DATA / take)
         rt = Retargeter(robot)
         targets = np.array([rt(p) for p in poses])
-        lim = JointLimits.from_joints(robot.joints)
-        dt = 1.0 / max(b.control_hz for b in robot.buses)
-        rows = {}
-        for guard in (True, False):
-            safety = robot.safety if guard else dataclasses.replace(robot.safety, collision=None)
-            sup = Supervisor(lim, safety, dt)
-            sup.start(lim.neutral_rad, 0.0)
-            n, latency, i, cmds = len(poses), 0.3, 0, []
-            for k in range(int(((n - 1) / 30 + latency + 0.5) / dt)):
-                now = k * dt
-                while i < n and i / 30 + 0.1 <= now:  # each frame 200 ms before it is due
-                    sup.push(i / 30, targets[i], now, i / 30 + latency)
-                    i += 1
-                cmds.append(sup.tick(now))
-            c = m.clearance(np.array(cmds))
-            rows[guard] = (int((c < 0).sum()), int((c < m.margin_m - TOL).sum()), sup.self_collisions_avoided)
-            if guard:
-                _check_limits(np.vstack([lim.neutral_rad, cmds]), dt, lim)
+        sup = Supervisor(lim, robot.safety, dt)
+        sup.start(lim.neutral_rad, 0.0)
+        n, latency, i, cmds = len(poses), 0.3, 0, []
+        for k in range(int(((n - 1) / 30 + latency + 0.5) / dt)):
+            now = k * dt
+            while i < n and i / 30 + 0.1 <= now:  # each frame 200 ms before it is due
+                sup.push(i / 30, targets[i], now, i / 30 + latency)
+                i += 1
+            cmds.append(sup.tick(now))
+        cmds = np.array(cmds)
+        c = m.clearance(cmds)
         print(
-            f"{name} {take}: ticks {len(cmds)}; guard: colliding {rows[True][0]}, within margin "
-            f"{rows[True][1]}, avoided {rows[True][2]}; filter alone: colliding {rows[False][0]}, "
-            f"within margin {rows[False][1]}"
+            f"{name} {take}: ticks {len(cmds)}, colliding {int((c < 0).sum())}, within margin "
+            f"{int((c < m.margin_m - TOL).sum())}, self_collisions_avoided {sup.self_collisions_avoided}"
         )
-        assert rows[True][0] == 0 and rows[True][1] == 0
+        assert c.min() >= m.margin_m - TOL, c.min()
+        _check_limits(np.vstack([lim.neutral_rad, cmds]), dt, lim)
