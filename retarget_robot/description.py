@@ -27,6 +27,21 @@ Joint ``source`` forms (see ``retarget_robot.retarget`` for the frames):
 - ``{direction: shoulder_pitch | shoulder_roll | shoulder_yaw | elbow, arm: left | right}``:
   arm angles from the upper-arm and forearm directions (joint positions).
 - ``null``: not driven; the joint holds ``neutral_rad``.
+
+Optional ``collision:`` section (``retarget_robot.collision``; every key optional and checked,
+lengths in metres, defaults from the SMPL-X rest skeleton): the self-collision guard's capsules
+and margin. The neutral pose must keep every checked pair ``margin_m`` apart (else an error)::
+
+    collision:
+      enabled: true            # false: no self-collision guard
+      margin_m: 0.02           # the closest two non-adjacent links may come
+      shoulder_width_m: 0.316  # between the shoulder joints
+      torso: {width_m: 0.253, depth_m: 0.174, height_m: 0.459}  # chest width, spine diameter
+      head: {radius_m: 0.082, neck_m: 0.164, neck_radius_m: 0.03, forward_m: 0.01}
+      upper_arm: {length_m: 0.268, radius_m: 0.035}
+      forearm: {length_m: 0.253, radius_m: 0.035}
+      hand: {length_m: 0.175, radius_m: 0.035}
+      ignore: [[l_hand, r_hand]]  # pairs of links not checked
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ Supervisor (margin kept, never a jump, limits kept), and the real takes on the e
 from __future__ import annotations
 
 import dataclasses
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -372,3 +373,17 @@ def test_real_takes_command_no_collision(name):
         )
         assert c.min() >= m.margin_m - TOL, c.min()
         _check_limits(np.vstack([lim.neutral_rad, cmds]), dt, lim)
+
+
+def test_documented_collision_section_loads():
+    """The ``collision:`` example in retarget_robot.description's docstring is a valid section."""
+    import yaml
+
+    from speechact.retarget_robot import description
+
+    doc = description.__doc__
+    block = doc[doc.index("    collision:\n") :].split('"""')[0]
+    section = yaml.safe_load(textwrap.dedent(block))["collision"]
+    m = robot_from_dict(_raw(**section)).safety.collision
+    assert m.margin_m == section["margin_m"] and m.dims["hand.length_m"] == section["hand"]["length_m"]
+    assert frozenset(("l_hand", "r_hand")) not in {frozenset(p) for p in m.link_pairs}
