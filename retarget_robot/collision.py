@@ -436,19 +436,31 @@ class CollisionGuard:
             self._keep = np.array(keep, dtype=bool)
             self.skipped_pairs = tuple(dict.fromkeys(p for p, k in zip(model.pair_links, keep) if not k))
         self.active = bool(self._keep.any())
-        self._lever = model.lever_m[self._map]
-        self._ref_q = np.zeros(len(names))  # the last pose checked and its clearance
-        self._ref_c = -math.inf
+        # per checked pair and bus joint: how far (m per rad) the joint can move either link
+        lever = model.lever_m[self._map]
+        kept = [p for p, k in zip(model.pair_links, self._keep) if k]
+        moved = [_links_moved_by(model, {int(i)}) for i in self._map]
+        self._pair_lever = np.array(
+            [
+                [lever[j] if (la in moved[j] or lb in moved[j]) else 0.0 for j in range(len(names))]
+                for la, lb in kept
+            ]
+        ).reshape(len(kept), len(names))
+        self._ref_q = np.zeros(len(names))  # the last pose checked and its pair distances
+        self._ref_d = np.full(len(kept), -math.inf)
         self.skipped = 0  # ticks accepted by the distance bound alone (no kinematics)
         self.checked = 0  # ticks that ran the kinematics
 
-    def clearance(self, q_bus: np.ndarray) -> np.ndarray:
-        """(K,) clearance of bus configurations (K, n_bus)."""
+    def pair_distances(self, q_bus: np.ndarray) -> np.ndarray:
+        """(K, P) distances of the pairs this bus checks, for bus configurations (K, n_bus)."""
         q_bus = np.atleast_2d(q_bus)
         full = np.repeat(self._full[None], q_bus.shape[0], axis=0)
         full[:, self._map] = q_bus
-        d = self.model.pair_distances(full)[:, self._keep]
-        return d.min(axis=1)
+        return self.model.pair_distances(full)[:, self._keep]
+
+    def clearance(self, q_bus: np.ndarray) -> np.ndarray:
+        """(K,) clearance of bus configurations (K, n_bus)."""
+        return self.pair_distances(q_bus).min(axis=1)
 
     def _paths(self, q: np.ndarray, v: np.ndarray, a: np.ndarray, dt: float, lo, hi) -> np.ndarray:
         """(B, 1 + m, n): each candidate (B, n) and every point of its stopping path (braking
@@ -467,49 +479,50 @@ class CollisionGuard:
     def apply(self, q0, v0, q1, a_max, dt, lo, hi) -> tuple[np.ndarray, bool]:
         """(command, acted): the filter's step q0 -> q1 (q0's velocity v0), kept or shortened.
 
-        Far from every collision no kinematics run: from the last pose checked (clearance c),
-        no capsule end point of q1 or of its stopping path is more than
-        ``sum(lever * (|q1 - q_ref| + v1^2 / (2 a)))`` away, so c minus that bound >= margin is
-        enough (``skipped`` counts those ticks)."""
+        Far from every collision no kinematics run: from the last pose checked (pair distances
+        d), no capsule end point of a pair's links at q1 or along its stopping path is more than
+        ``sum(lever * (|q1 - q_ref| + v1^2 / (2 a)))`` (over the joints that move those links)
+        from where it was, so d minus that bound >= margin for every pair is enough (``skipped``
+        counts those ticks)."""
         if not self.active:
             return q1, False
         v1 = (q1 - q0) / dt
         travel = np.abs(q1 - self._ref_q) + v1 * v1 / (2.0 * a_max)
-        if self._ref_c - float(self._lever @ travel) >= self.margin:
+        if (self._ref_d - self._pair_lever @ travel).min() >= self.margin:
             self.skipped += 1
             return q1, False
         self.checked += 1
         p1 = self._paths(q1[None], v1[None], a_max, dt, lo, hi)[0]
-        c_path = self.clearance(p1)
-        c1 = float(c_path.min())
+        d_path = self.pair_distances(p1)
+        c1 = float(d_path.min())
         if c1 >= self.margin:
-            self._set_ref(q1, c_path[0])
+            self._set_ref(q1, d_path[0])
             return q1, False
         c_now = float(self.clearance(q0[None])[0])
         if c_now < self.margin and c1 >= c_now:  # already too close: moving out (or no deeper) is fine
-            self._set_ref(q1, c_path[0])
+            self._set_ref(q1, d_path[0])
             return q1, False
         vb = np.sign(v0) * np.maximum(np.abs(v0) - a_max * dt, 0.0)
         qb = np.minimum(np.maximum(q0 + vb * dt, lo), hi)
         cands = qb[None] + FRACTIONS[:, None] * (q1 - qb)[None]  # (B, n)
         paths = self._paths(cands, (cands - q0) / dt, a_max, dt, lo, hi)  # (B, S, n)
         b, s, n = paths.shape
-        c_all = self.clearance(paths.reshape(b * s, n)).reshape(b, s)
-        c = c_all.min(axis=1)
+        d_all = self.pair_distances(paths.reshape(b * s, n)).reshape(b, s, -1)
+        c = d_all.min(axis=(1, 2))
         ok = np.nonzero(c >= self.margin)[0]
         if len(ok):
             pick = int(ok[0])  # the largest fraction that is clear
         else:  # nothing is clear (the last command was not): the most clearance
             pick = int(np.argmax(c))
             if c1 > c[pick]:
-                self._set_ref(q1, c_path[0])
+                self._set_ref(q1, d_path[0])
                 return q1, False
-        self._set_ref(cands[pick], c_all[pick, 0])
+        self._set_ref(cands[pick], d_all[pick, 0])
         return cands[pick], True
 
-    def _set_ref(self, q: np.ndarray, c: float) -> None:
+    def _set_ref(self, q: np.ndarray, d: np.ndarray) -> None:
         self._ref_q = q.copy()
-        self._ref_c = float(c)
+        self._ref_d = d.copy()
 
 
 def _links_moved_by(model: CollisionModel, joints: set[int]) -> set[str]:
