@@ -26,6 +26,10 @@ Three pieces, all driven by explicit time stamps so that tests replay them exact
   coming back ramp again), ``shutdown`` (ease to neutral, then ``done`` when every joint is
   within ``neutral_tolerance_rad`` and still, or after ``shutdown_timeout_s``). Clamps are
   counted by cause (position, velocity, acceleration) and by phase (ramp, tracking, ease).
+  After every filter step, in every phase, the self-collision guard (``retarget_robot.collision``,
+  the robot's ``safety.collision`` model) shortens a step that would bring two links closer than
+  its margin (between braking and the filter's step, so every limit still holds; the filter
+  continues from the command sent), counted in ``self_collisions_avoided``.
 """
 
 from __future__ import annotations
