@@ -34,9 +34,10 @@ Position, velocity and acceleration limits: q_s = qb + s (q1 - qb) lies between 
 that obey every per-joint box limit of the filter (inside [min, max], |v| <= v_max,
 |v - v_prev| <= a dt), so it obeys them too; the filter continues from (q_s, (q_s - q) / dt)
 on the next tick. A command is never made to jump: the guard only picks a point between
-braking and the filter's step. Where the last command itself was not clear (the servos
-started, or were resynced, in a colliding pose), the filter's step is kept when it does not
-come closer than the last command was, else the candidate with the most clearance.
+braking and the filter's step. Pairs that are already within the margin at the
+last command (the servos started, or were resynced, in such a pose: the robot is physically
+there) are excused until they clear it, so the robot can move out; the other pairs are guarded
+as usual, and from the first command that keeps every pair clear the margin holds throughout.
 """
 
 from __future__ import annotations
@@ -449,6 +450,7 @@ class CollisionGuard:
         self._ref_q = np.zeros(len(names))  # the last pose checked and its pair distances
         self._ref_d = np.full(len(kept), -math.inf)
         self.skipped = 0  # ticks accepted by the distance bound alone (no kinematics)
+        self.excused_pairs = 0  # at the last check: pairs within the margin at the last command
         self.checked = 0  # ticks that ran the kinematics
 
     def pair_distances(self, q_bus: np.ndarray) -> np.ndarray:
@@ -493,13 +495,14 @@ class CollisionGuard:
             return q1, False
         self.checked += 1
         p1 = self._paths(q1[None], v1[None], a_max, dt, lo, hi)[0]
-        d_path = self.pair_distances(p1)
-        c1 = float(d_path.min())
+        d = self.pair_distances(np.vstack([q0[None], p1]))
+        d0, d_path = d[0], d[1:]
+        # pairs already within the margin at the last command (the servos started, or were
+        # resynced, there) are excused until they clear it: the others are guarded as usual
+        check = d0 >= self.margin
+        self.excused_pairs = int((~check).sum())
+        c1 = float(d_path[:, check].min()) if check.any() else math.inf
         if c1 >= self.margin:
-            self._set_ref(q1, d_path[0])
-            return q1, False
-        c_now = float(self.clearance(q0[None])[0])
-        if c_now < self.margin and c1 >= c_now:  # already too close: moving out (or no deeper) is fine
             self._set_ref(q1, d_path[0])
             return q1, False
         vb = np.sign(v0) * np.maximum(np.abs(v0) - a_max * dt, 0.0)
@@ -508,11 +511,11 @@ class CollisionGuard:
         paths = self._paths(cands, (cands - q0) / dt, a_max, dt, lo, hi)  # (B, S, n)
         b, s, n = paths.shape
         d_all = self.pair_distances(paths.reshape(b * s, n)).reshape(b, s, -1)
-        c = d_all.min(axis=(1, 2))
+        c = d_all[:, :, check].min(axis=(1, 2))
         ok = np.nonzero(c >= self.margin)[0]
         if len(ok):
             pick = int(ok[0])  # the largest fraction that is clear
-        else:  # nothing is clear (the last command was not): the most clearance
+        else:  # nothing is clear (rounding, or a pair just cleared): the most clearance
             pick = int(np.argmax(c))
             if c1 > c[pick]:
                 self._set_ref(q1, d_path[0])

@@ -302,7 +302,8 @@ N = len(DXL.joints)
 )
 def test_property_margin_and_limits_hold_whatever_the_targets(present, frame_values, gaps):
     """Whatever the targets (through links, NaN, inf, far outside the limits) and their timing:
-    every limit holds at every tick, and from a clear start every command keeps the margin."""
+    every limit holds at every tick, and from the first clear command on every command keeps
+    the margin."""
     robot = DXL
     m = robot.safety.collision
     lim = JointLimits.from_joints(robot.joints)
@@ -325,10 +326,11 @@ def test_property_margin_and_limits_hold_whatever_the_targets(present, frame_val
     cmds = np.array(cmds)
     _check_limits(cmds, 0.01, lim)
     c = m.clearance(cmds)
-    if c[0] >= m.margin_m:
-        assert c.min() >= m.margin_m - TOL, c.min()
-    else:  # started inside the margin: never deeper than where it started
-        assert c.min() >= min(c[0], m.margin_m) - TOL
+    # from the first command that keeps every pair clear (the start, where that is clear) on,
+    # every command does; pairs within the margin at a colliding start are excused until they clear
+    clear = np.nonzero(c >= m.margin_m)[0]
+    if len(clear):
+        assert c[clear[0] :].min() >= m.margin_m - TOL, c[clear[0] :].min()
 
 
 # -- the real takes ------------------------------------------------------------------------------
@@ -387,3 +389,22 @@ def test_documented_collision_section_loads():
     m = robot_from_dict(_raw(**section)).safety.collision
     assert m.margin_m == section["margin_m"] and m.dims["hand.length_m"] == section["hand"]["length_m"]
     assert frozenset(("l_hand", "r_hand")) not in {frozenset(p) for p in m.link_pairs}
+
+
+def test_a_colliding_start_moves_out_then_is_guarded():
+    """Servos that start inside the margin (present positions in a colliding pose) are not held
+    there: the pairs already too close are excused until they clear it, then guarded."""
+    robot = DXL
+    m = robot.safety.collision
+    start = _pose(robot, **CROSSINGS["torso"])
+    assert m.clearance(start[None])[0] < 0
+    goal = _pose(robot, **CROSSINGS["head"])  # neutral first, then through the head
+    frames = [(i / 30, m.neutral_rad) for i in range(180)] + [(i / 30, goal) for i in range(180, 400)]
+    sup, cmds, _, lim, dt = _run(robot, frames, 13.0, present=start)
+    _check_limits(cmds, dt, lim)
+    c = m.clearance(cmds)
+    clear = np.nonzero(c >= m.margin_m)[0]
+    assert len(clear) and c[clear[0] :].min() >= m.margin_m - TOL
+    at_neutral = np.abs(cmds[: int(6.0 / dt)] - m.neutral_rad).max(axis=1) < 1e-3
+    assert at_neutral.any()  # it got out and reached neutral before the head crossing
+    assert sup.self_collisions_avoided > 0  # and the head crossing was stopped short
