@@ -429,6 +429,7 @@ class BusController:
             "late_frames": sup.late_frames,
             "starved_ticks": sup.starved_ticks,
             "nan_held": sup.nan_held,
+            "self_collisions_avoided": sup.self_collisions_avoided,
             "limit_violations": self.limit_violations,
             "velocity_violations": self.velocity_violations,
             "acceleration_violations": self.acceleration_violations,

@@ -525,6 +525,7 @@ class RobotSink:
             "clamped": sum(s["clamped"] for s in per.values()),
             "clamps": clamps,
             "limit_violations": sum(s["limit_violations"] for s in per.values()),
+            "self_collisions_avoided": sum(s["self_collisions_avoided"] for s in per.values()),
             "faults": faults,
             "recoveries": recoveries,
             "torque_off": all(s["torque_off"] for s in per.values()) if per else None,
@@ -570,6 +571,8 @@ class RobotSink:
             f"acc {cause.get('acceleration', 0)}; start {phase.get('ramp', 0)} ease {phase.get('ease', 0)})"
         )
         line = f"robot {phases} {hz:.0f}Hz lat {lat_s} {clamp} faults {nf}"
+        if top.get("self_collisions_avoided"):
+            line += f" self-collisions avoided {top['self_collisions_avoided']}"
         for name, s in per.items():  # a lost port or a stopped loop outranks everything else
             if s["link"]:
                 line += f" [{name}: {s['link']}]"

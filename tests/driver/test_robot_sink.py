@@ -120,6 +120,10 @@ def test_recording_drives_the_mock_and_ends_at_neutral_with_torque_off(yaml, hz)
     stats, sink, mock, sampler, t0 = _stream(yaml, 3.5, initial=initial)
     assert stats["close_errors"] == [] and stats["reason"] == "duration reached"
     assert stats["limit_violations"] == 0
+    # the self-collision guard's count reaches the stats (per bus and summed); the take's start
+    # moves clear of every link, so the guard has nothing to avoid there
+    per_bus = [s["self_collisions_avoided"] for s in stats["sinks"][sink.name]["buses"].values()]
+    assert stats["self_collisions_avoided"] == sum(per_bus) >= 0
     assert not HARD_FAULTS & set(stats["faults"]), stats["faults"]
     assert stats["bus_hz"] == pytest.approx(hz, rel=0.05)
     assert stats["bus_writes"] > 3.0 * hz
