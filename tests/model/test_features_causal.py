@@ -204,16 +204,19 @@ def test_the_recipes_reproduce_the_shipped_framing_and_causal_is_one_key_away(tm
 
     from speechact.model.train_config import load_recipe
 
-    shipped = _json.loads(resources.files("speechact.model").joinpath("assets/default/model.json").read_text())
+    shipped = _json.loads(
+        resources.files("speechact.model").joinpath("assets/default/model.json").read_text()
+    )
     shipped_framing = MfccConfig.from_dict(shipped["features"]).framing
     # bundled: the recipe of model/assets/default must rebuild what ships; paper: SpeechAct's centred MFCC
     for name in ("bundled", "small", "paper"):
         assert load_recipe(name).model.features.framing == shipped_framing == "centered", name
     size = tmp_path / "small_causal.yaml"
     size.write_text(
-        resources.files("speechact.config").joinpath("model/small.yaml").read_text().replace(
-            "features: {}", "features: {framing: causal}"
-        )
+        resources.files("speechact.config")
+        .joinpath("model/small.yaml")
+        .read_text()
+        .replace("features: {}", "features: {framing: causal}")
     )
     recipe = tmp_path / "r.yaml"
     recipe.write_text(f"model: {size}\n")
