@@ -506,6 +506,17 @@ def host_api_name(sd, info: dict) -> str:
         return "?"
 
 
+def device_rate_hz(sd, index: int, info: dict, kind: str) -> int:
+    """The rate to open device ``index`` at: 16 kHz when it takes it (no resampling), else its
+    default rate. ``kind``: "input" or "output"."""
+    check = sd.check_input_settings if kind == "input" else sd.check_output_settings
+    try:
+        check(device=index, channels=1, dtype="float32", samplerate=SAMPLE_RATE_HZ)
+        return SAMPLE_RATE_HZ
+    except (ValueError, sd.PortAudioError):
+        return int(round(float(info["default_samplerate"])))
+
+
 class _Recent:
     """The last ``n`` values of a series (bounded for day-long streams) and their percentiles."""
 
@@ -602,13 +613,7 @@ class MicAudioSource:
         self.device_index, info = resolve_device(sd, self.device, "input", label)
         self.device_name = str(info.get("name", device))
         self.host_api = host_api_name(sd, info)
-        try:
-            sd.check_input_settings(
-                device=self.device_index, channels=1, dtype="float32", samplerate=SAMPLE_RATE_HZ
-            )
-            self.rate_hz = SAMPLE_RATE_HZ
-        except (ValueError, sd.PortAudioError):
-            self.rate_hz = int(round(float(info["default_samplerate"])))
+        self.rate_hz = device_rate_hz(sd, self.device_index, info, "input")
         self._reblock = _Reblocker(label, self.rate_hz, self.block)
         self._check = _Checker(label, self.rate_hz, 1)
         self._count = _Counters()

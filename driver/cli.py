@@ -16,6 +16,9 @@ examples:
   speechact demo                                   speech -> model -> simulated robot + viewer
   speechact generate talk.wav -o talk.npz          whole file, offline
   speechact stream --audio mic --ws 127.0.0.1:8765 live, to avatars
+  speechact stream --audio mic:ReSpeaker --vmc --play   a USB mic array, voice monitor in sync
+  speechact say "Hello, I am a robot." --viewer 8080     text to speech, in sync
+  speechact devices                                audio inputs and outputs
   speechact stream --motion take.npz --robot config/robots/dxl_upper_body.yaml --bus mock
   speechact bus scan --bus dynamixel:/dev/ttyUSB0@1000000
 

@@ -45,6 +45,7 @@ from speechact.driver.audio import (
     PaClock,
     _one_line,
     _Recent,
+    device_rate_hz,
     host_api_name,
     import_sounddevice,
     parse_device,
@@ -145,13 +146,7 @@ class Playback:
         if self._want_rate is not None:
             self.rate_hz = int(self._want_rate)
         else:
-            try:
-                sd.check_output_settings(
-                    device=self.device_index, channels=1, dtype="float32", samplerate=SAMPLE_RATE_HZ
-                )
-                self.rate_hz = SAMPLE_RATE_HZ
-            except (ValueError, sd.PortAudioError):
-                self.rate_hz = int(round(float(info["default_samplerate"])))
+            self.rate_hz = device_rate_hz(sd, self.device_index, info, "output")
         if self.rate_hz != SAMPLE_RATE_HZ:
             import soxr
 

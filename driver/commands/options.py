@@ -13,3 +13,15 @@ def add_expressiveness_argument(p) -> None:
         help="gesture size around the idle pose, timing unchanged: 0 = idle only, "
         "0.5 = half-size gestures (small robots), 1 = default, up to 2",
     )
+
+
+def add_model_arguments(p) -> None:
+    """The "model" option group of the commands that stream through the engine (stream, say)."""
+    m = p.add_argument_group("model")
+    m.add_argument("--model", metavar="DIR", help="exported model directory (default: the bundled model)")
+    m.add_argument("--speaker", help="speaker name from the model's metadata")
+    m.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    m.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
+    m.add_argument("--top-k", type=int, metavar="K", help="sample only among the K most likely codes")
+    m.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    add_expressiveness_argument(m)

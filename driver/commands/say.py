@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from speechact.driver import sync
-from speechact.driver.commands.options import add_expressiveness_argument
+from speechact.driver.commands.options import add_model_arguments
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
 
@@ -57,13 +57,7 @@ def register(sub) -> None:
     v.add_argument(
         "--words-per-minute", type=int, metavar="WPM", help="espeak-ng speaking rate (default 175)"
     )
-    m = p.add_argument_group("model")
-    m.add_argument("--model", metavar="DIR", help="exported model directory (default: the bundled model)")
-    m.add_argument("--speaker", help="speaker name from the model's metadata")
-    m.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    m.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
-    m.add_argument("--top-k", type=int, metavar="K", help="sample only among the K most likely codes")
-    add_expressiveness_argument(m)
+    add_model_arguments(p)
     o = p.add_argument_group("output")
     o.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
     o.add_argument("--fast", action="store_true", help="do not pace in real time (with --record, no robot)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from speechact.driver import sync
-from speechact.driver.commands.options import add_expressiveness_argument
+from speechact.driver.commands.options import add_model_arguments
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
 
@@ -33,7 +33,12 @@ def register(sub) -> None:
     )
     src = p.add_argument_group("source")
     one = src.add_mutually_exclusive_group(required=True)
-    one.add_argument("--audio", metavar="mic|PATH|-", help="mic, an audio file, or - (16 kHz f32 stdin)")
+    one.add_argument(
+        "--audio",
+        metavar="mic[:NAME|INDEX]|PATH|-",
+        help="the default mic or one by name/index (see `speechact devices`), an audio file, "
+        "or - (16 kHz f32 stdin)",
+    )
     one.add_argument("--motion", metavar="REC.npz", help="replay a BEAT2-layout recording (no model)")
     src.add_argument(
         "--stdin-format",
@@ -43,14 +48,7 @@ def register(sub) -> None:
     src.add_argument("--fast", action="store_true", help="do not pace files in real time")
     src.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
     src.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of stream time")
-    m = p.add_argument_group("model")
-    m.add_argument("--model", metavar="DIR", help="exported model directory (default: the bundled model)")
-    m.add_argument("--speaker", help="speaker name from the model's metadata")
-    m.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    m.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
-    m.add_argument("--top-k", type=int, metavar="K", help="sample only among the K most likely codes")
-    m.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
-    add_expressiveness_argument(m)
+    add_model_arguments(p)
     o = p.add_argument_group("output")
     o.add_argument(
         "--record",
