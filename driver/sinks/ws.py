@@ -665,14 +665,9 @@ class WebSocketSink:
                 flush=True,
             )
 
-    def _static_response(self, connection: ServerConnection, path: str) -> Response:
-        f = self._static.get(path)
-        if f is None:
-            return connection.respond(404, f"not found: {path}\n")
-        body = f.read_bytes()
-        ctype = mimetypes.guess_type(f.name)[0] or "application/octet-stream"
-        if ctype.startswith("text/") or ctype == "application/javascript":
-            ctype += "; charset=utf-8"
+    def _ok_response(self, body: bytes, ctype: str) -> Response:
+        """200 with ``body``: never cached (the page and mesh change with the package), one per
+        connection."""
         self.http_served += 1
         headers = Headers(
             [
@@ -683,6 +678,16 @@ class WebSocketSink:
             ]
         )
         return Response(200, "OK", headers, body)
+
+    def _static_response(self, connection: ServerConnection, path: str) -> Response:
+        f = self._static.get(path)
+        if f is None:
+            return connection.respond(404, f"not found: {path}\n")
+        body = f.read_bytes()
+        ctype = mimetypes.guess_type(f.name)[0] or "application/octet-stream"
+        if ctype.startswith("text/") or ctype == "application/javascript":
+            ctype += "; charset=utf-8"
+        return self._ok_response(body, ctype)
 
     async def _generated_response(self, connection: ServerConnection, path: str) -> Response:
         fut = self._generated_cache.get(path)
@@ -695,16 +700,7 @@ class WebSocketSink:
             self.client_errors += 1
             self._log(f"cannot make {path}: {type(e).__name__}: {str(e)[:200]}")
             return connection.respond(500, f"cannot make {path}\n")
-        self.http_served += 1
-        headers = Headers(
-            [
-                ("Content-Type", ctype),
-                ("Content-Length", str(len(body))),
-                ("Cache-Control", "no-store"),
-                ("Connection", "close"),
-            ]
-        )
-        return Response(200, "OK", headers, body)
+        return self._ok_response(body, ctype)
 
     def _hello(self, fmt: str) -> str:
         return json.dumps({**self._hello_base, "format": fmt}, separators=(",", ":"))
