@@ -16,18 +16,17 @@ so a playback that ignored the output latency fails. On a busy machine the devic
 
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 import pytest
 
-from speechact.driver.audio import MicAudioSource, load_audio_16k
+from speechact.driver.audio import load_audio_16k
 from speechact.driver.playback import OUTPUT_BLOCK_S, Playback
 from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 from tests.conftest import DATA
-from tests.fakes.pulse import pulse_audio_module  # noqa: F401
+from tests.fakes.pulse import MonitorRecorder, pulse_audio_module  # noqa: F401
 
 SPEECH = DATA / "2_scott_0_3_3_s10-20.wav"
 REC_BLOCK_MS = 10.0
@@ -42,45 +41,6 @@ def speaker(pulse_audio_module):  # noqa: F811
     pulse_audio_module.activate()
     yield pulse_audio_module
     pulse_audio_module.deactivate()
-
-
-class _Recorder:
-    """The speaker's monitor through PortAudio, on a daemon thread: blocks with arrival times."""
-
-    def __init__(self, device: str) -> None:
-        # A generous input buffer: a busy machine must not make the recorder drop audio.
-        self.src = MicAudioSource(REC_BLOCK_MS, device=device, latency=0.2)
-        self.got: list[tuple[np.ndarray, float]] = []
-        self._stop = threading.Event()
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            for block, arrival in self.src.blocks():
-                self.got.append((block, arrival))
-                if self._stop.is_set():
-                    break
-        except BaseException as e:  # reported by stop()
-            self.error = e
-
-    def stop(self) -> tuple[np.ndarray, np.ndarray]:
-        """(samples, t_first): t_first[k] is the monotonic time of sample 0 that block k's own
-        ADC time implies (constant while the recording is contiguous; after audio lost in an
-        input overflow, the blocks that follow say so)."""
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self.src.close()
-        assert not self._thread.is_alive()
-        assert self.error is None, self.error
-        assert self.src.stats()["dropped_blocks"] == 0
-        assert self.src.stats()["adc_timestamps"]
-        x = np.concatenate([b for b, _ in self.got])
-        n = self.got[0][0].shape[0]
-        ends = np.array([a for _, a in self.got])  # time of each block's last sample
-        k = np.arange(ends.shape[0])
-        return x, ends - ((k + 1) * n - 1) / SAMPLE_RATE_HZ
 
 
 def _play(speech: np.ndarray, pb: Playback) -> float:
@@ -134,7 +94,8 @@ def _segment_errors(recorded, t_first, speech, due0) -> list[tuple[float, float]
 def test_speech_leaves_the_speaker_at_arrival_plus_delay(speaker, rate_hz):
     speech = load_audio_16k(SPEECH)[: 2 * SAMPLE_RATE_HZ]  # 2 s of real speech
     delay_s = 0.3
-    rec = _Recorder(speaker.speaker_monitor)
+    # a generous input buffer: a busy machine must not make the recorder drop audio
+    rec = MonitorRecorder(speaker.speaker_monitor, REC_BLOCK_MS, latency=0.2)
     pb = Playback(speaker.speaker, delay_s=delay_s, rate_hz=rate_hz)
     try:
         pb.open()
@@ -144,6 +105,8 @@ def test_speech_leaves_the_speaker_at_arrival_plus_delay(speaker, rate_hz):
         pb.close()
         time.sleep(0.1)
         recorded, t_first = rec.stop()
+        assert rec.src.stats()["dropped_blocks"] == 0
+        assert rec.src.stats()["adc_timestamps"]
     st = pb.stats()
     segs = _segment_errors(recorded, t_first, speech, sample0_arrival + delay_s)
     good = [e for e, peak in segs if peak > 0.9 and abs(e) < TOLERANCE_S]

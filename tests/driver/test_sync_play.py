@@ -8,14 +8,13 @@ import json
 import shutil
 import subprocess
 import sys
-import threading
 
 import numpy as np
 import pytest
 
-from speechact.driver.audio import MicAudioSource, load_audio_16k
+from speechact.driver.audio import load_audio_16k
 from speechact.model.features import SAMPLE_RATE_HZ
-from tests.fakes.pulse import pulse_audio_module  # noqa: F401
+from tests.fakes.pulse import MonitorRecorder, pulse_audio_module  # noqa: F401
 
 REC_BLOCK_MS = 10.0
 # Where the played speech is found in the recording: the playback's output buffer (10 ms), the
@@ -29,40 +28,6 @@ def speaker(pulse_audio_module):  # noqa: F811
     pulse_audio_module.activate()
     yield pulse_audio_module
     pulse_audio_module.deactivate()
-
-
-class _Monitor:
-    """The virtual speaker's monitor through PortAudio on a daemon thread, each block with the
-    time its last sample was played (the source's ADC time)."""
-
-    def __init__(self, device: str) -> None:
-        self.src = MicAudioSource(REC_BLOCK_MS, device=device)
-        self.got: list[tuple[np.ndarray, float]] = []
-        self._stop = threading.Event()
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            for block, arrival in self.src.blocks():
-                self.got.append((block, arrival))
-                if self._stop.is_set():
-                    break
-        except BaseException as e:
-            self.error = e
-
-    def stop(self) -> tuple[np.ndarray, float]:
-        """(samples, monotonic time of sample 0: the median over blocks)."""
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self.src.close()
-        assert not self._thread.is_alive() and self.error is None, self.error
-        x = np.concatenate([b for b, _ in self.got])
-        n = self.got[0][0].shape[0]
-        ends = np.array([a for _, a in self.got])
-        first = ends - ((np.arange(ends.shape[0]) + 1) * n - 1) / SAMPLE_RATE_HZ
-        return x, float(np.median(first))
 
 
 def _found_at(recorded: np.ndarray, rec_t0: float, speech: np.ndarray) -> tuple[float, float]:
@@ -82,11 +47,12 @@ def test_say_plays_the_speech_on_the_speaker_delayed_by_the_sessions_latency(spe
     cmd = [sys.executable, "-m", "speechact.driver.cli", "say", "Hello, I am a robot. How are you today?"]
     cmd += ["--play-device", speaker.speaker, "--stats-json", str(stats), "--save-speech", str(saved)]
     cmd += ["--quiet", "--viewer", "0"]
-    mon = _Monitor(speaker.speaker_monitor)
+    mon = MonitorRecorder(speaker.speaker_monitor, REC_BLOCK_MS)
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path, env=speaker.env)
     finally:
-        recorded, rec_t0 = mon.stop()
+        recorded, t_first = mon.stop()
+        rec_t0 = float(np.median(t_first))  # monotonic time of sample 0: the median over blocks
     assert p.returncode == 0, p.stderr[-2000:]
     assert "playing the audio on" in p.stderr
     s = json.loads(stats.read_text())

@@ -354,3 +354,51 @@ def pulse_audio(tmp_path):
 def pulse_audio_module(tmp_path_factory):
     """The same, shared by the tests of one module (start-up costs about 2 s)."""
     yield from _serve(tmp_path_factory.mktemp("pulse"))
+
+
+class MonitorRecorder:
+    """The virtual speaker's monitor recorded through PortAudio on a daemon thread, each block
+    with its ADC time (the time its last sample was played). ``latency``: the input's PortAudio
+    latency (a generous one keeps a busy machine from making the recorder drop audio)."""
+
+    def __init__(self, device: str, block_ms: float = 10.0, latency: float | str | None = None) -> None:
+        import threading
+
+        from speechact.driver.audio import DEFAULT_MIC_LATENCY, MicAudioSource
+
+        self.src = MicAudioSource(
+            block_ms, device=device, latency=DEFAULT_MIC_LATENCY if latency is None else latency
+        )
+        self.got: list = []
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for block, arrival in self.src.blocks():
+                self.got.append((block, arrival))
+                if self._stop.is_set():
+                    break
+        except BaseException as e:  # reported by stop()
+            self.error = e
+
+    def stop(self):
+        """(samples, t_first): t_first[k] is the monotonic time of sample 0 that block k's own
+        ADC time implies (constant while the recording is contiguous; after audio lost in an
+        input overflow, the blocks that follow say so)."""
+        import numpy as np
+
+        from speechact.model.features import SAMPLE_RATE_HZ
+
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.src.close()
+        assert not self._thread.is_alive()
+        assert self.error is None, self.error
+        x = np.concatenate([b for b, _ in self.got])
+        n = self.got[0][0].shape[0]
+        ends = np.array([a for _, a in self.got])  # time of each block's last sample
+        k = np.arange(ends.shape[0])
+        return x, ends - ((k + 1) * n - 1) / SAMPLE_RATE_HZ
