@@ -22,21 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from speechact.model.body import layout
+from speechact.model.data.motion import load_body_poses
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.retarget_robot.retarget import Retargeter
 from speechact.retarget_robot.safety import JointLimits, Supervisor
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
 TAKES = ("2_scott_0_1_1_body.npz", "2_scott_0_2_2_body.npz")
-
-
-def load_take(path: Path) -> np.ndarray:
-    with np.load(path) as z:
-        body = np.asarray(z["poses"], dtype=np.float64)
-    poses = np.zeros((body.shape[0], layout.POSE_DIM))
-    poses[:, : body.shape[1]] = body
-    return poses
 
 
 def per_call_us(fn, repeat: int) -> float:
@@ -64,7 +56,7 @@ def kinematics_row(robot, repeat: int) -> dict:
 
 def take_row(robot, take: str, latency_s: float, guard: bool) -> dict:
     m = robot.safety.collision
-    poses = load_take(DATA / take)
+    poses = load_body_poses(DATA / take)
     rt = Retargeter(robot)
     targets = np.array([rt(p) for p in poses])
     lim = JointLimits.from_joints(robot.joints)

@@ -40,6 +40,7 @@ import numpy as np
 
 from speechact.model.body import layout
 from speechact.model.body.skeleton import default_skeleton
+from speechact.model.data.motion import load_body_poses
 from speechact.retarget_robot.description import DirectionSource, example_robot_path, load_robot
 from speechact.retarget_robot.retarget import MIRROR_X, Retargeter, arm_rotation
 from speechact.retarget_robot.safety import CAUSES, TRACK, JointLimits, Supervisor
@@ -50,15 +51,6 @@ FPS = 30.0
 WINDOW = 4
 DOWN = np.array([0.0, -1.0, 0.0])
 QUANTITIES = ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow")
-
-
-def load_take(path: Path) -> np.ndarray:
-    """(T, 165) poses: the body-only take padded with zeros (jaw, eyes, hands at rest)."""
-    with np.load(path) as z:
-        body = np.asarray(z["poses"], dtype=np.float64)
-    poses = np.zeros((body.shape[0], layout.POSE_DIM))
-    poses[:, : body.shape[1]] = body
-    return poses
 
 
 def human_segments(rt: Retargeter, poses: np.ndarray, arms) -> dict[str, np.ndarray]:
@@ -214,7 +206,7 @@ def main(argv=None) -> int:
     for name in args.robots:
         robot = load_robot(example_robot_path(name))
         for take in args.takes:
-            row = run_one(robot, load_take(DATA / take), args, np.random.default_rng(args.seed))
+            row = run_one(robot, load_body_poses(DATA / take), args, np.random.default_rng(args.seed))
             row.update(
                 take=take,
                 filter=args.filter,

@@ -226,3 +226,16 @@ def check_alignment(
             f"{max_audio_tail_s} s"
         )
     return min(frames, int(np.floor(audio_frames + 1e-6)))
+
+
+def load_body_poses(path: str | Path) -> np.ndarray:
+    """(T, 165) float64 poses of a body-only take (``poses`` of the first P <= 165 values per
+    frame, e.g. tests/data/*_body.npz: the 22 body joints), the rest of the layout at rest (zeros:
+    jaw, eyes, hands at their mean pose)."""
+    with np.load(path) as z:
+        body = np.asarray(z["poses"], dtype=np.float64)
+    if body.ndim != 2 or body.shape[1] > layout.POSE_DIM:
+        raise InputError(f"{path}: key 'poses' must be (T, <= {layout.POSE_DIM}), got {body.shape}")
+    poses = np.zeros((body.shape[0], layout.POSE_DIM))
+    poses[:, : body.shape[1]] = body
+    return poses

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from speechact.model.body import layout
+from speechact.model.data.motion import load_body_poses
 from speechact.model.errors import InputError
 from speechact.model.strict_yaml import load_yaml_file
 from speechact.retarget_robot.collision import segment_distances
@@ -336,14 +336,6 @@ def test_property_margin_and_limits_hold_whatever_the_targets(present, frame_val
 # -- the real takes ------------------------------------------------------------------------------
 
 
-def _take(path: Path) -> np.ndarray:
-    with np.load(path) as z:
-        body = np.asarray(z["poses"], dtype=np.float64)
-    poses = np.zeros((body.shape[0], layout.POSE_DIM))
-    poses[:, : body.shape[1]] = body
-    return poses
-
-
 @pytest.mark.parametrize("name", ROBOTS)
 def test_real_takes_command_no_collision(name):
     """Both BEAT2 takes through the retargeting, the filter and the guard, with due times 300 ms
@@ -355,7 +347,7 @@ def test_real_takes_command_no_collision(name):
     lim = JointLimits.from_joints(robot.joints)
     dt = 1.0 / max(b.control_hz for b in robot.buses)
     for take in TAKES:
-        poses = _take(DATA / take)
+        poses = load_body_poses(DATA / take)
         rt = Retargeter(robot)
         targets = np.array([rt(p) for p in poses])
         sup = Supervisor(lim, robot.safety, dt)
