@@ -21,6 +21,7 @@ from speechact.model.runtime import DEFAULT_MODEL_DIR, MotionEngine, generate_of
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.retarget_robot.retarget import Retargeter
 from tests.conftest import DATA, LIBRIVOX, TAKE1, TAKE2
+from tests.model.streaming import push_in_blocks
 
 FPS = layout.MOTION_FPS
 SPEECH_CLIPS = (
@@ -233,12 +234,7 @@ def test_engine_streaming_equals_offline_and_is_deterministic(runner):
     ref = generate_offline(runner, x, seed=4)
     for blocks in ([1, 7, 5000, 13], [1600]):
         engine = MotionEngine(runner, seed=4)
-        frames, i, k = [], 0, 0
-        while i < x.shape[0]:
-            n = blocks[k % len(blocks)]
-            frames += engine.push(x[i : i + n])
-            i, k = i + n, k + 1
-        frames += engine.flush()
+        frames = push_in_blocks(engine, x, blocks)
         assert len(frames) == ref["visemes"].shape[0]
         # visemes, blinks and mouth come from the same audio samples and the same speaking
         # probabilities (equal in any blocks): the same bits

@@ -19,6 +19,7 @@ from speechact.model.body.models import load_body_model
 from speechact.model.errors import InputError
 from speechact.model.runtime import DEFAULT_MODEL_DIR, MotionEngine, generate_offline, open_runner
 from tests.conftest import DATA, LIBRIVOX
+from tests.model.streaming import push_in_blocks
 
 UNSEEN = DATA / "2_scott_0_3_3_s10-20.wav"
 FPS = layout.MOTION_FPS
@@ -291,12 +292,7 @@ def test_streaming_in_any_blocks_equals_offline_with_the_idle(runner, kw):
     assert ref["gesture_weight"].min() == 0.0 and ref["gesture_weight"].max() > 0.3
     for blocks in ([1, 7, 5000, 13], [1600]):
         engine = MotionEngine(runner, **kw)
-        frames, i, k = [], 0, 0
-        while i < x.shape[0]:
-            n = blocks[k % len(blocks)]
-            frames += engine.push(x[i : i + n])
-            i, k = i + n, k + 1
-        frames += engine.flush()
+        frames = push_in_blocks(engine, x, blocks)
         assert [f.index for f in frames] == list(range(ref["poses"].shape[0]))
         np.testing.assert_array_equal([f.speech_prob for f in frames], ref["speech_prob"])
         np.testing.assert_allclose(np.stack([f.poses for f in frames]), ref["poses"], atol=2e-5)

@@ -34,6 +34,7 @@ from speechact.model.translator import sample_codes
 from tests.conftest import LIBRIVOX, TAKE1
 from tests.fakes.no_torch import BLOCK_TORCH
 from tests.fakes.tiny_model import tiny_model
+from tests.model.streaming import push_in_blocks
 from tests.model.tolerance import assert_f32_close, f32_tol, torch_reductions
 
 MOTION_KEYS = ("poses", "trans", "expressions")
@@ -62,12 +63,7 @@ def speech():
 def _stream(runner, samples, blocks, **kw):
     """Push ``samples`` in blocks of the given sizes (cycled), flush; return stacked arrays."""
     engine = MotionEngine(runner, **kw)
-    frames, i, k = [], 0, 0
-    while i < samples.shape[0]:
-        n = blocks[k % len(blocks)]
-        frames += engine.push(samples[i : i + n])
-        i, k = i + n, k + 1
-    frames += engine.flush()
+    frames = push_in_blocks(engine, samples, blocks)
     assert [f.index for f in frames] == list(range(len(frames)))
     return {
         "poses": np.stack([f.poses for f in frames]),
