@@ -65,6 +65,10 @@ MOCK_REPLY_TIMEOUT_MS = 15.0  # in-process virtual CAN: thread scheduling, not t
 # A reply from the in-process mock chain counts as late only past this: on a loaded 2-core host the
 # mock's thread is scheduled tens of ms late while nothing is wrong with the "servo".
 MOCK_LATE_MS = 30.0
+# Tries per transaction against the in-process mock (a real bus: 2). On a loaded host the mock's
+# thread can miss a 10 ms packet timeout twice in a row at start-up, and one unanswered
+# configuration write ends the start ("write operating_mode: no reply"); the servo is not at fault.
+MOCK_RETRIES = 4
 # The status timeout at start-up (open, first read, torque on) against the in-process mock: each
 # transaction gives up the interpreter lock several times (write, select, read on both sides), and
 # behind a busy Python thread each hand-back can wait the 5 ms switch interval, so replies came
@@ -228,6 +232,7 @@ def build_buses(
                         latency_timer_ms=MOCK_LATENCY_TIMER_MS,
                         **{
                             "late_ms": MOCK_LATE_MS,
+                            "retries": MOCK_RETRIES,
                             "setup_latency_timer_ms": MOCK_SETUP_LATENCY_TIMER_MS,
                             **opts,
                         },
