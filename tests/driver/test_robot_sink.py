@@ -78,15 +78,33 @@ def _goals_by_joint(robot, mock):
     return {k: np.array(v) for k, v in out.items()}
 
 
+def _goal_times_by_joint(robot, mock):
+    """{joint: [time s the simulated servo received each goal, ...]} (as _goals_by_joint)."""
+    out = {j.name: [] for j in robot.joints}
+    if hasattr(mock, "goal_log"):
+        by_id = {j.id: j for j in robot.joints}
+        for t, sid, _ in mock.goal_log:
+            out[by_id[sid].name].append(t)
+    else:
+        for j in robot.joints:
+            out[j.name] = [t for t, _, kp in mock.motors[j.id].goal_log if kp > 0]
+    return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+
+
 def _check_wire(robot, mock, *, period_s):
     goals = _goals_by_joint(robot, mock)
+    times = _goal_times_by_joint(robot, mock)
     for j in robot.joints:
         g = goals[j.name]
         assert len(g) > 50, j.name
         quantum = j.model.rad_per_tick if hasattr(j.model, "rad_per_tick") else 2 * j.model.p_max_rad / 65535
         assert g.min() >= j.min_rad - quantum and g.max() <= j.max_rad + quantum, j.name
-        step = np.abs(np.diff(g)).max()
-        assert step <= j.max_velocity_rad_s * period_s + 2 * quantum, (j.name, step)
+        # consecutive goals at most one control period of the velocity limit apart; across a gap
+        # in the goals (a servo rebooted after a fault, restarted from where it really is) the
+        # limit holds over the gap's own duration
+        interval = np.maximum(np.diff(times[j.name]), period_s)
+        excess = np.abs(np.diff(g)) - (j.max_velocity_rad_s * interval + 2 * quantum)
+        assert excess.max() <= 0, (j.name, np.abs(np.diff(g)).max())
     return goals
 
 
