@@ -47,6 +47,15 @@ are at rest; a chain of local rotations composes parent first: ``R = R_parent @ 
    smooth weight that falls to 0 (hold) at the singularity, and angles are unwrapped against
    the previous frame, so the output never jumps by 2 pi or flips sides.
 
+3. Inverse kinematics (opt-in per arm, a description's ``ik:`` section; needs its ``urdf:``):
+   the same upper-arm and forearm directions, turned into the URDF base link's axes (REP 103:
+   x forward, y left, z up), are matched by the robot's own kinematics, with the hand position
+   scaled to the robot's size (``retarget_robot.ik``: damped least squares within the joint
+   limits, warm-started from the previous frame). No assumed joint layout: any URDF arm whose
+   chain runs from the torso link through shoulder and elbow to the wrist. The solved angles are
+   the URDF's, which are the servos' (sign 1, scale 1, offset 0), and go through the safety
+   filter like every other joint.
+
 A frame whose inputs are not finite gives NaN for the joints that depend on them: the safety
 filter holds the last safe command for those.
 """
@@ -60,6 +69,7 @@ from scipy.spatial.transform import Rotation
 
 from speechact.model.body import layout
 from speechact.retarget_robot.description import DirectionSource, Robot, RotationSource
+from speechact.retarget_robot.ik import SMPL_TO_REP103, ArmIk, IkResult
 
 TORSO_CHAIN = ("Pelvis", "Spine1", "Spine2", "Spine3")
 ARM_JOINTS = {
@@ -220,10 +230,14 @@ class Retargeter:
                 self._direction.setdefault(src.arm, []).append((i, src.quantity))
             else:
                 self._fixed.append(i)
+        self._ik = [_IkArm(robot, spec) for spec in getattr(robot, "ik", ()) or ()]
+        for ik in self._ik:
+            self._direction.pop(ik.arm, None)
+        self.ik_results: dict[str, IkResult] = {}  # the last frame's solve per IK arm
         self._rest_dirs: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        if self._direction:
+        if self._direction or self._ik:
             needed.update(TORSO_CHAIN)
-            for arm in self._direction:
+            for arm in [*self._direction, *(ik.arm for ik in self._ik)]:
                 upper, elbow = ARM_CHAINS[arm]
                 needed.update((*upper, elbow))
             if rest is None:
@@ -237,6 +251,7 @@ class Retargeter:
         self._scale = np.array([j.scale for j in robot.joints])
         self._offset = np.array([j.offset_rad for j in robot.joints])
         self._neutral = np.array([j.neutral_rad for j in robot.joints])
+        self._fixed_set = set(self._fixed)
         self._mouth = [  # jaw-opening joints: they follow the frame's mouth openness when it has one
             i
             for i, j in enumerate(robot.joints)
@@ -259,6 +274,9 @@ class Retargeter:
     def reset(self) -> None:
         """Forget the previous frame (start of a new stream)."""
         self._arm_state = {arm: ArmState() for arm in ARM_JOINTS}
+        for ik in self._ik:
+            ik.solver.reset()
+        self.ik_results = {}
 
     def source_angles(
         self, poses: np.ndarray, joints: np.ndarray | None = None, mouth_open: float | None = None
@@ -300,7 +318,19 @@ class Retargeter:
                     out[i] = angles[q]
         if mouth_open is not None and self._mouth:
             out[self._mouth] = float(mouth_open) * MOUTH_OPEN_FULL_JAW_RAD
+        for ik in self._ik:
+            # the chain's other joints at this frame's servo angles (their own sources), then solve
+            other = ik.fixed_q.copy()
+            for k, i in ik.other:
+                other[k] = self._neutral[i] if i in self._fixed_set else self._servo(i, out[i])
+            u, f = self.arm_segments(local, ik.arm)
+            res = ik.solver(SMPL_TO_REP103 @ u, SMPL_TO_REP103 @ f, other)
+            self.ik_results[ik.arm] = res
+            out[ik.out_index] = res.q[ik.solved]
         return out
+
+    def _servo(self, i: int, source: float) -> float:
+        return float(self._sign[i] * self._scale[i] * source + self._offset[i])
 
     def __call__(
         self, poses: np.ndarray, joints: np.ndarray | None = None, mouth_open: float | None = None
@@ -313,3 +343,35 @@ class Retargeter:
 
     def as_dict(self, q: np.ndarray) -> dict[str, float]:
         return {n: float(v) for n, v in zip(self.joint_names, q)}
+
+
+class _IkArm:
+    """One arm of a description's ``ik:`` section: its solver and where its angles go."""
+
+    def __init__(self, robot: Robot, spec) -> None:
+        from speechact.retarget_robot.kinematics import Chain
+
+        chain = Chain(robot.urdf, spec.base, spec.wrist, (spec.shoulder, spec.elbow, spec.wrist))
+        index = {n: i for i, n in enumerate(robot.joint_names)}
+        self.arm = spec.arm
+        solved = np.array([n in spec.joints for n in chain.joint_names], dtype=bool)
+        lower, upper = chain.lower.copy(), chain.upper.copy()
+        q0 = np.zeros(chain.n)
+        # URDF joints on the chain but not in the description stay at 0; the description's
+        # other joints there move with their own sources (``other``: chain slot, output index)
+        self.other: list[tuple[int, int]] = []
+        for k, name in enumerate(chain.joint_names):
+            if name not in index:
+                continue
+            j = robot.joints[index[name]]
+            if solved[k]:
+                lower[k], upper[k] = j.min_rad, j.max_rad
+            else:
+                self.other.append((k, index[name]))
+            q0[k] = j.neutral_rad
+        self.solved = solved
+        self.out_index = np.array([index[n] for n in np.array(chain.joint_names)[solved]], dtype=int)
+        self.fixed_q = np.zeros(chain.n)
+        self.solver = ArmIk(
+            chain, lower=lower, upper=upper, q_neutral=q0, weights=spec.weights, variable=solved
+        )
