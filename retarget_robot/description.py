@@ -28,6 +28,16 @@ Joint ``source`` forms (see ``retarget_robot.retarget`` for the frames):
   arm angles from the upper-arm and forearm directions (joint positions).
 - ``null``: not driven; the joint holds ``neutral_rad``.
 
+Optional ``urdf:`` key (``retarget_robot.urdf``): a URDF file (path relative to the YAML) that
+gives the kinematic chain, each joint's axis and its limits. Every YAML joint must be a
+revolute (or continuous) joint of the URDF, by name; the URDF's joint angle is the servo's
+angle. ``min_rad`` / ``max_rad`` may be left out (the URDF's are used) or narrow the URDF's; a
+YAML limit wider than the URDF's, or a ``max_velocity_rad_s`` above the URDF's velocity limit,
+is refused. The YAML keeps ids, servo models, sources, speeds, neutral and safety. Meshes are
+not loaded (missing mesh files are fine)::
+
+    urdf: urdf/upper_body.urdf
+
 Optional ``collision:`` section (``retarget_robot.collision``; every key optional and checked,
 lengths in metres, defaults from the SMPL-X rest skeleton): the self-collision guard's capsules
 and margin. The neutral pose must keep every checked pair ``margin_m`` apart (else an error)::
@@ -421,6 +431,10 @@ class Robot:
     joints: tuple[JointConfig, ...]
     safety: SafetyConfig = SafetyConfig()
     path: Path | None = None
+    # The parsed URDF (``retarget_robot.urdf.UrdfModel``) when the description names one.
+    urdf: object = field(default=None, compare=False, repr=False)
+    # Where each joint's limits came from: {joint: {"min_rad": "urdf" | "yaml", "max_rad": ...}}.
+    limit_origin: dict = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.joints:
@@ -509,12 +523,15 @@ class Robot:
                 kw.update(changes)
                 b = BusConfig(**kw)
             buses.append(b)
-        return Robot(self.name, tuple(buses), self.joints, self.safety, self.path)
+        from dataclasses import replace
+
+        return replace(self, buses=tuple(buses))
 
 
 TOP_KEYS = (
     "name",
     "description",
+    "urdf",
     "calibration",
     "models",
     "buses",
@@ -637,6 +654,8 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
     joints_raw = raw.get("joints")
     if not isinstance(joints_raw, list) or not joints_raw:
         raise InputError("key 'joints' must be a list of joints")
+    urdf = _load_description_urdf(raw.get("urdf"), path)
+    limit_origin: dict[str, dict[str, str]] = {}
     joints = []
     for i, jraw in enumerate(joints_raw):
         if not isinstance(jraw, dict):
@@ -647,6 +666,8 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         w = f"joint {jname!r}"
         _check_keys(w, jraw, JOINT_KEYS)
         merged = {**defaults, **jraw}
+        if urdf is not None:
+            limit_origin[jname] = _limits_from_urdf(w, merged, urdf)
         if "bus" not in merged:
             if len(buses) != 1:
                 raise InputError(f"{w}: key 'bus' is required when the robot has several buses")
@@ -681,7 +702,72 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         if not cal.is_absolute() and path is not None:
             cal = Path(path).parent / cal
         robot = apply_lerobot_calibration(robot, cal)
+    if urdf is not None:
+        from dataclasses import replace
+
+        robot = replace(robot, urdf=urdf, limit_origin=limit_origin)
     return with_collision_model(robot, raw.get("collision"))
+
+
+def _load_description_urdf(value, path: Path | None):
+    """The ``urdf:`` key -> a ``UrdfModel`` (None when absent). Imports yourdfpy only here."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise InputError(f"key 'urdf' must be a path to a URDF file, got {_shown(value)}")
+    from speechact.retarget_robot.urdf import load_urdf
+
+    p = Path(value).expanduser()
+    if not p.is_absolute() and path is not None:
+        p = Path(path).parent / p
+    return load_urdf(p)
+
+
+def _limits_from_urdf(w: str, merged: dict, urdf) -> dict[str, str]:
+    """Fill ``merged``'s missing limits from the URDF joint of the same name; refuse wider ones.
+
+    Returns where each limit came from ({"min_rad": "urdf" | "yaml", "max_rad": ...})."""
+    name = merged["name"]
+    uj = urdf.joints.get(name)
+    if uj is None:
+        raise InputError(
+            f"{w}: not a joint of the URDF {urdf.path}; its revolute joints: {list(urdf.rotary_joints)}"
+        )
+    if not uj.rotary:
+        raise InputError(
+            f"{w}: the URDF {urdf.path} has it as a {uj.type} joint; a servo drives a revolute "
+            "(or continuous) joint"
+        )
+    if uj.mimic is not None:
+        raise InputError(
+            f"{w}: the URDF {urdf.path} has it mimic {uj.mimic[0]!r}; drive {uj.mimic[0]!r} instead"
+        )
+    origin = {}
+    for key, bound, side in (("min_rad", uj.lower_rad, "lower"), ("max_rad", uj.upper_rad, "upper")):
+        if key not in merged:
+            if bound is None:
+                raise InputError(
+                    f"{w}: the URDF {urdf.path} gives no {side} limit ({uj.type} joint): set key {key!r}"
+                )
+            merged[key] = bound
+            origin[key] = "urdf"
+            continue
+        v = _finite(w, key, merged[key])
+        origin[key] = "yaml"
+        if bound is not None and (v < bound - 1e-9 if side == "lower" else v > bound + 1e-9):
+            raise InputError(
+                f"{w}: key {key!r} {v:g} is wider than the URDF's {side} limit {bound:g} ({urdf.path}); "
+                "narrow it or leave it out to use the URDF's"
+            )
+    vmax = uj.velocity_rad_s
+    if vmax is not None and "max_velocity_rad_s" in merged:
+        v = _finite(w, "max_velocity_rad_s", merged["max_velocity_rad_s"], positive=True)
+        if v > vmax + 1e-9:
+            raise InputError(
+                f"{w}: key 'max_velocity_rad_s' {v:g} is above the URDF's velocity limit {vmax:g} rad/s "
+                f"({urdf.path})"
+            )
+    return origin
 
 
 def with_collision_model(robot: Robot, raw=None) -> Robot:
