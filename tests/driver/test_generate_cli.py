@@ -128,9 +128,9 @@ def test_bad_input_gives_one_line_errors_and_no_output(tiny, tmp_path, capsys):
 
 
 def test_without_a_bundled_model_the_error_says_to_pass_model(tmp_path, capsys, monkeypatch):
-    from speechact.model import runtime
+    from speechact.model.runtime import metadata  # where default_model_dir() reads it
 
-    monkeypatch.setattr(runtime, "DEFAULT_MODEL_DIR", tmp_path / "assets" / "default")
+    monkeypatch.setattr(metadata, "DEFAULT_MODEL_DIR", tmp_path / "assets" / "default")
     rc = main(["generate", str(WAV), "-o", str(tmp_path / "x.npz"), "--quiet"])
     _one_line_error(capsys, rc, "no bundled model", "--model DIR")
     assert list(tmp_path.iterdir()) == []
