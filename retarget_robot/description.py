@@ -435,6 +435,8 @@ class Robot:
     urdf: object = field(default=None, compare=False, repr=False)
     # Where each joint's limits came from: {joint: {"min_rad": "urdf" | "yaml", "max_rad": ...}}.
     limit_origin: dict = field(default_factory=dict, compare=False, repr=False)
+    # Arms retargeted by inverse kinematics (``retarget_robot.ik.IkArmSpec``), from ``ik:``.
+    ik: tuple = field(default=(), compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.joints:
@@ -532,6 +534,7 @@ TOP_KEYS = (
     "name",
     "description",
     "urdf",
+    "ik",
     "calibration",
     "models",
     "buses",
@@ -706,6 +709,12 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         from dataclasses import replace
 
         robot = replace(robot, urdf=urdf, limit_origin=limit_origin)
+    if raw.get("ik") is not None:
+        from dataclasses import replace
+
+        from speechact.retarget_robot.ik import parse_ik_section
+
+        robot = replace(robot, ik=parse_ik_section(raw["ik"], robot))
     return with_collision_model(robot, raw.get("collision"))
 
 
@@ -720,7 +729,7 @@ def _load_description_urdf(value, path: Path | None):
     p = Path(value).expanduser()
     if not p.is_absolute() and path is not None:
         p = Path(path).parent / p
-    return load_urdf(p)
+    return load_urdf(p, named_by=f"urdf: {value}")
 
 
 def _limits_from_urdf(w: str, merged: dict, urdf) -> dict[str, str]:

@@ -243,11 +243,21 @@ def _opt(v) -> float | None:
     return None if v is None else float(v)
 
 
-def load_urdf(path: str | Path) -> UrdfModel:
+def _import_yourdfpy(named_by: str):
+    try:
+        import yourdfpy
+    except ImportError:
+        raise InputError(
+            f"the description names a URDF ({named_by}): that needs yourdfpy: pip install 'speechact[urdf]'"
+        ) from None
+    return yourdfpy
+
+
+def load_urdf(path: str | Path, *, named_by: str | None = None) -> UrdfModel:
     """Parse a URDF file into a ``UrdfModel``. Problems are one-line ``InputError``s naming the file.
 
     The XML is read strictly first (no DTD or entities, no network, at most 8 MiB); meshes are
-    not loaded.
+    not loaded. ``named_by``: how the description named it (for the missing-yourdfpy error).
     """
     path = Path(path)
     try:
@@ -260,7 +270,8 @@ def load_urdf(path: str | Path) -> UrdfModel:
         raise InputError(
             f"{path}: URDF is {len(data)} bytes, more than {MAX_URDF_BYTES} (meshes go in separate files)"
         )
-    from lxml import etree
+    yourdfpy = _import_yourdfpy(named_by or str(path))
+    from lxml import etree  # a dependency of yourdfpy
 
     parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False, huge_tree=False)
     try:
@@ -287,8 +298,6 @@ def load_urdf(path: str | Path) -> UrdfModel:
                 f"{path}: joint {el.get('name')!r}: type {el.get('type')!r} is not a URDF joint type "
                 "(revolute, continuous, prismatic, fixed, floating, planar)"
             )
-
-    import yourdfpy
 
     try:
         urdf = yourdfpy.URDF.load(

@@ -263,3 +263,30 @@ def test_example_streams_a_real_take_on_the_mock_bus_within_the_urdf_limits():
     assert not any(chain.torque().values())  # ended at neutral, torque off
     for sid, p in chain.positions_rad().items():
         assert p == pytest.approx(by_id[sid].neutral_rad, abs=robot.safety.neutral_tolerance_rad + 0.02)
+
+
+def test_without_yourdfpy_a_urdf_description_says_what_to_install(tmp_path):
+    code = (
+        "import sys\n"
+        "sys.modules['yourdfpy'] = None  # as if not installed\n"
+        "from speechact.model.errors import InputError\n"
+        "from speechact.retarget_robot.description import example_robot_path, load_robot\n"
+        "load_robot(example_robot_path('dxl_upper_body'))\n"
+        "try:\n"
+        "    load_robot(example_robot_path('urdf_upper_body'))\n"
+        "except InputError as e:\n"
+        "    print(e)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, timeout=120, capture_output=True, text=True
+    )
+    line = out.stdout.strip()
+    assert "urdf_upper_body.yaml" in line and "urdf: urdf/upper_body.urdf" in line, line
+    assert "pip install 'speechact[urdf]'" in line and "\n" not in line
+
+
+def test_ik_example_names_the_urdf_links_of_both_arms():
+    robot = load_robot(example_robot_path("urdf_upper_body_ik"))
+    assert robot.urdf is not None and [a.arm for a in robot.ik] == ["left", "right"]
+    assert robot.joint_names == load_robot(EXAMPLE).joint_names
+    assert load_robot(EXAMPLE).ik == ()
