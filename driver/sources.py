@@ -9,19 +9,20 @@ from pathlib import Path
 import numpy as np
 
 from speechact.model.body import layout
-from speechact.model.data.motion import load_motion_npz
+from speechact.model.data.motion import FACE_TRACKS, load_motion_npz
 from speechact.model.frame import MotionFrame
 
 
 class MotionFileSource:
-    """Replays ``poses``/``trans``/``expressions`` of an .npz at 30 fps.
+    """Replays ``poses``/``trans``/``expressions`` of an .npz at 30 fps, with the face tracks a
+    stream's ``--record`` wrote (visemes, blink, mouth_open, speech_prob) where the file has them.
 
     realtime: sleep so frame n leaves at n/30 s after the start; else as fast as possible.
     """
 
     def __init__(self, path: str | Path, *, realtime: bool = True, clock=time.monotonic, sleep=time.sleep):
         self.path = Path(path)
-        self.motion = load_motion_npz(self.path)
+        self.motion = load_motion_npz(self.path, with_face=True)
         self.realtime = realtime
         self._clock, self._sleep = clock, sleep
         self._sent = 0
@@ -44,8 +45,19 @@ class MotionFileSource:
                     expressions=m["expressions"][i],
                     index=i,
                     origin_s=self._clock(),
+                    **self._face(i),
                 )
             ]
+
+    def _face(self, i: int) -> dict:
+        """Frame i's recorded face and voice activity (a stream's ``--record``), where it has them."""
+        out = {}
+        for key in FACE_TRACKS:
+            track = self.motion.get(key)
+            if track is None or np.isnan(track[i]).any():
+                continue
+            out[key] = float(track[i]) if track.ndim == 1 else track[i]
+        return out
 
     def close(self) -> None:
         pass

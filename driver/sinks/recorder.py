@@ -3,7 +3,7 @@
 Memory stays flat however long the stream: ``write`` copies each frame into a block of
 ``BLOCK_FRAMES`` rows, and every full block is appended to raw little-endian float32 files in a
 hidden staging folder beside the target (``.NAME.XXXX.staging/poses.f32``, ``trans.f32``,
-``expressions.f32``). ``close`` builds the final file from those, block by block (the .npz
+``expressions.f32``, and the optional face tracks ``OPTIONAL``). ``close`` builds the final file from those, block by block (the .npz
 members are streamed into the zip; the BVH rows are converted a block at a time), in a
 temporary file that is renamed over the target only when it is complete.
 
@@ -28,6 +28,7 @@ from typing import TextIO
 import numpy as np
 
 from speechact.model.body import layout
+from speechact.model.data.motion import FACE_TRACKS
 from speechact.model.errors import InputError
 from speechact.model.fileio import atomic_path, atomic_savez, write_new_file
 from speechact.model.frame import MotionFrame
@@ -37,6 +38,9 @@ from speechact.model.frame import MotionFrame
 BLOCK_FRAMES = 512
 # The staged arrays: name -> values per frame. Their rows are float32 little-endian on disk.
 STAGED = {"poses": layout.POSE_DIM, "trans": 3, "expressions": layout.EXPRESSION_DIM}
+# Staged too, and written to the .npz when any frame had them: the live face and voice activity
+# (``MotionFrame.visemes``, ``blink``, ``mouth_open``, ``speech_prob``); NaN rows where a frame had none.
+OPTIONAL = FACE_TRACKS
 ROW_DTYPE = np.dtype("<f4")
 COPY_BYTES = 1 << 20
 # The ``mark_incomplete`` reason the stream loop gives when an exception ends the stream.
@@ -84,10 +88,12 @@ class Staging:
         folder.mkdir(parents=True, exist_ok=True)
         self.dir = Path(tempfile.mkdtemp(prefix=f".{prefix}.", suffix=".staging", dir=folder))
         self.block_frames = block_frames
-        self._block = {k: np.zeros((block_frames, d), ROW_DTYPE) for k, d in STAGED.items()}
+        self.dims = {**STAGED, **OPTIONAL}
+        self._block = {k: np.zeros((block_frames, d), ROW_DTYPE) for k, d in self.dims.items()}
         self._files = {}
+        self.present = dict.fromkeys(OPTIONAL, False)  # did any frame have this optional track
         try:
-            for k in STAGED:
+            for k in self.dims:
                 self._files[k] = open(self.dir / f"{k}.f32", "wb")  # noqa: SIM115 (closed in close_files)
         except BaseException:
             self.remove()
@@ -101,6 +107,13 @@ class Staging:
         self._block["poses"][i] = frame.poses
         self._block["trans"][i] = frame.trans
         self._block["expressions"][i] = frame.expressions
+        for k in OPTIONAL:
+            value = getattr(frame, k)
+            if value is None:
+                self._block[k][i] = np.nan
+            else:
+                self._block[k][i] = value
+                self.present[k] = True
         self.filled += 1
         self.frames += 1
         if self.filled == self.block_frames:
@@ -123,7 +136,7 @@ class Staging:
 
     def rows(self, name: str) -> Iterator[np.ndarray]:
         """The staged rows of ``name`` as (k, dim) float32 arrays, k <= block_frames."""
-        dim = STAGED[name]
+        dim = self.dims[name]
         with open(self.file(name), "rb") as f:
             while True:
                 data = f.read(self.block_frames * dim * ROW_DTYPE.itemsize)
@@ -257,12 +270,14 @@ def _npy_header(shape: tuple[int, ...]) -> bytes:
 
 def write_beat2_npz_from_staging(tmp: Path, staging: Staging, betas=None) -> None:
     """The BEAT2-layout .npz (the members ``np.savez`` writes) at ``tmp``, each staged array
-    streamed from its raw file into its zip member in ``COPY_BYTES`` pieces."""
+    streamed from its raw file into its zip member in ``COPY_BYTES`` pieces; the optional face
+    tracks that any frame had follow (``mouth_open`` and ``speech_prob`` as (T,) arrays)."""
     n = staging.frames
+    arrays = {**STAGED, **{k: d for k, d in OPTIONAL.items() if staging.present[k]}}
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-        for name, dim in STAGED.items():
+        for name, dim in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
-                member.write(_npy_header((n, dim)))
+                member.write(_npy_header((n,) if name in OPTIONAL and dim == 1 else (n, dim)))
                 with open(staging.file(name), "rb") as raw:
                     shutil.copyfileobj(raw, member, COPY_BYTES)
         for name, value in _beat2_extras(betas).items():

@@ -26,6 +26,9 @@ _MOTION_KEYS = (
     ("expressions", False, lambda t: (t, layout.EXPRESSION_DIM)),
 )
 _FLOAT_TYPES = "real floats (float16, float32 or float64)"
+# The live face and voice activity a stream records beside the body (``--record``): key -> values
+# per frame. Each in [0, 1]; NaN marks a frame that had none (``load_motion_npz(with_face=True)``).
+FACE_TRACKS = {"visemes": 5, "blink": 2, "mouth_open": 1, "speech_prob": 1}
 
 
 class _Member:
@@ -78,8 +81,12 @@ class _Member:
         return np.frombuffer(data, dtype=self.dtype).reshape(self.shape, order=order)
 
 
-def load_motion_npz(path: str | Path) -> dict[str, np.ndarray]:
+def load_motion_npz(path: str | Path, *, with_face: bool = False) -> dict[str, np.ndarray]:
     """Load and check a BEAT2-layout .npz: ``poses`` (T,165), ``trans`` (T,3), ``expressions`` (T,100).
+
+    with_face: also return the ``FACE_TRACKS`` the file has (a stream's ``--record``: ``visemes``
+    (T,5), ``blink`` (T,2), ``mouth_open`` (T,), ``speech_prob`` (T,)), each in [0, 1] or NaN
+    for a frame without one; absent keys are left out.
 
     ``expressions`` may be absent (zeros are used); ``betas`` defaults to zeros (300,);
     ``mocap_frame_rate``, when present, must be the scalar 30. Only these keys are read (others,
@@ -104,7 +111,10 @@ def load_motion_npz(path: str | Path) -> dict[str, np.ndarray]:
         raise InputError(f"{path}: cannot read the motion file ({e.strerror or e})") from None
     with zf:
         entries = {i.filename[: -len(".npy")]: i for i in zf.infolist() if i.filename.endswith(".npy")}
-        return _load_members(path, zf, entries)
+        arrays = _load_members(path, zf, entries)
+        if with_face:
+            arrays.update(_load_face_tracks(path, zf, entries, arrays["poses"].shape[0]))
+        return arrays
 
 
 def _load_members(path: Path, zf: zipfile.ZipFile, entries: dict[str, zipfile.ZipInfo]) -> dict:
@@ -155,6 +165,25 @@ def _load_members(path: Path, zf: zipfile.ZipFile, entries: dict[str, zipfile.Zi
                 f"{path}: key {key!r} has NaN/inf (first at index {tuple(int(i) for i in where)})"
             )
     return {key: arrays[key].astype(np.float32) for key in ("poses", "trans", "expressions", "betas")}
+
+
+def _load_face_tracks(path: Path, zf: zipfile.ZipFile, entries: dict, t: int) -> dict[str, np.ndarray]:
+    tracks = {}
+    for key, dim in FACE_TRACKS.items():
+        if key not in entries:
+            continue
+        m = _Member(path, zf, key, entries[key])
+        m.check_kind("f", _FLOAT_TYPES)
+        want = (t,) if dim == 1 else (t, dim)
+        if m.shape != want:
+            raise m.error(f"has shape {m.shape}, expected {want} (one row per frame of poses)")
+        a = m.read().astype(np.float32)
+        bad = ~np.isnan(a) & ~((a >= 0.0) & (a <= 1.0))
+        if bad.any():
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise m.error(f"has {float(a[where]):g} at index {where}, expected values in [0, 1] (or NaN)")
+        tracks[key] = a
+    return tracks
 
 
 def _check_frame_rate(m: _Member) -> None:
