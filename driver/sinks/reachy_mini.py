@@ -1,0 +1,353 @@
+"""Reachy Mini as a stream sink: MotionFrames -> head pose, body yaw, antennas, through its SDK.
+
+``speechact stream ... --robot reachy-mini [--reachy-host HOST[:PORT]]``. The robot's daemon
+(``reachy-mini-daemon``, from the ``reachy-mini`` package; on the wireless version it runs on the
+robot) owns the motors; this sink is an SDK client (``reachy_mini.ReachyMini``, which reaches the
+daemon over its WebSocket, ``ws://HOST:PORT/ws/sdk``, default port 8000). Installing the SDK:
+``pip install 'speechact[reachy]'`` (see the README: it needs PyGObject, which pip can only build
+with the system's GObject headers, and GStreamer's introspection data).
+
+The frames are mapped per frame (``retarget_robot.reachy_mini``: head from the SMPL-X neck and
+head, body yaw from the spine, antennas from the speaking probability) and then go exactly the
+way a servo robot's do: a ``BusController`` (``driver.bus.control``) runs the safety supervisor
+(start-up ramp from the present pose, velocity / acceleration / position limits per axis,
+watchdog to neutral, constant-latency play-out from ``MotionFrame.due_s``) at ``control_hz`` and
+writes each command to a ``ReachyMiniBus``, the ``Bus`` whose "joints" are the nine command axes.
+``close()`` eases to neutral (the SDK's init pose), turns the motors off (``disable_motors``,
+confirmed from the daemon's status) and disconnects, on every way out.
+
+Without argparse (tests)::
+
+    sink = ReachyMiniSink(host="localhost", port=8000)
+    sink.open()
+    for frame in frames:
+        sink.write(frame)
+    sink.close()
+    sink.stats()   # bus_writes, bus_hz, clamped, clamps, limit_violations, faults, latency_ms, status
+
+What it cannot do: if this process is killed (SIGKILL), the daemon keeps the last target with the
+motors on (there is no bus watchdog on the SDK's link); stop the daemon or call ``disable_motors``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from speechact.driver.bus.base import Bus, BusDisconnected, BusError
+from speechact.driver.bus.control import BusController
+from speechact.driver.stream import SinkFailed
+from speechact.model.errors import InputError
+from speechact.model.frame import MotionFrame
+from speechact.retarget_robot.reachy_mini import (
+    AXES,
+    LIMITS,
+    SAFETY,
+    ReachyMiniMapper,
+    axes_from_state,
+    command_pose,
+)
+
+DEFAULT_HOST = "localhost"
+DEFAULT_PORT = 8000  # the daemon's FastAPI port (``reachy-mini-daemon --fastapi-port``)
+CONTROL_HZ = 50.0  # the daemon's own control loop runs at 50 Hz (mockup backend: control_frequency)
+CONNECT_TIMEOUT_S = 5.0
+TORQUE_CONFIRM_TIMEOUT_S = 3.0  # the daemon publishes its status about once a second
+INSTALL_HINT = (
+    "the Reachy Mini SDK is not installed: pip install 'speechact[reachy]' (on Debian/Ubuntu first "
+    "apt install python3-gi gir1.2-gst-plugins-base-1.0 and use a venv made with "
+    "--system-site-packages, or install libgirepository1.0-dev libcairo2-dev so pip can build PyGObject)"
+)
+
+
+def parse_host(text: str | None) -> tuple[str, int]:
+    """``HOST[:PORT]`` -> (host, port); None -> the local daemon."""
+    if not text:
+        return DEFAULT_HOST, DEFAULT_PORT
+    host, sep, port = text.rpartition(":")
+    if not sep:
+        return text, DEFAULT_PORT
+    try:
+        p = int(port)
+    except ValueError:
+        p = -1
+    if not host or not 0 < p < 65536:
+        raise InputError(f"--reachy-host {text!r}: expected HOST or HOST:PORT (port 1-65535)")
+    return host, p
+
+
+class ReachyMiniBus(Bus):
+    """The Reachy Mini daemon as a ``Bus`` over the nine command axes (``AXES``; mm and rad).
+
+    ``client_factory(host, port, timeout_s)`` makes the SDK client (default: ``reachy_mini.
+    ReachyMini`` without media, automatic body yaw off so that the body yaw is ours).
+    """
+
+    kind = "reachy-mini"
+    joint_names = AXES
+
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        *,
+        connect_timeout_s: float = CONNECT_TIMEOUT_S,
+        torque_confirm_timeout_s: float = TORQUE_CONFIRM_TIMEOUT_S,
+        client_factory=None,
+    ) -> None:
+        super().__init__()
+        self.host, self.port = host, int(port)
+        self.connect_timeout_s = connect_timeout_s
+        self.torque_confirm_timeout_s = torque_confirm_timeout_s
+        self._factory = client_factory or _sdk_client
+        self.mini = None
+        self._lost = False
+        self.servo_ids = ()  # no servo ids: the daemon addresses the motors
+
+    @property
+    def where(self) -> str:
+        return f"reachy-mini daemon at {self.host}:{self.port}"
+
+    def open(self) -> None:
+        try:
+            self.mini = self._factory(self.host, self.port, self.connect_timeout_s)
+        except (ConnectionError, TimeoutError, OSError) as e:
+            raise BusDisconnected(
+                f"{self.where}: cannot connect ({e}); is the daemon running? "
+                "(`reachy-mini-daemon`, or `reachy-mini-daemon --mockup-sim` for a simulated robot)"
+            ) from None
+        self._lost = False
+
+    def close(self) -> None:
+        mini, self.mini = self.mini, None
+        if mini is None:
+            return
+        try:
+            mini.__exit__(None, None, None)  # media (none) and the WebSocket client
+        except Exception:
+            mini.client.disconnect()
+
+    def read_positions(self) -> dict[str, float]:
+        if self.mini is None or self._lost:
+            return {}
+        try:
+            head, antennas = self.mini.get_current_joint_positions()
+            pose = self.mini.get_current_head_pose()
+        except (ConnectionError, AssertionError):  # the SDK asserts when nothing was received yet
+            return {}
+        q = axes_from_state(pose, float(head[0]), antennas)  # head joint 0 is the body rotation
+        if not np.isfinite(q).all():
+            return {}
+        return dict(zip(AXES, q.tolist()))
+
+    def write_positions(self, positions: dict[str, float]) -> None:
+        if self.mini is None or self._lost:
+            raise BusDisconnected(f"{self.where}: not connected")
+        q = np.array([positions[a] for a in AXES], dtype=np.float64)
+        pose, antennas, body_yaw = command_pose(q)
+        try:
+            self.mini.set_target(head=pose, antennas=antennas, body_yaw=body_yaw)
+        except ConnectionError as e:
+            self._lost = True
+            raise BusDisconnected(f"{self.where}: {e}") from None
+
+    def set_torque(self, enabled: bool) -> None:
+        if enabled:
+            if self.mini is None:
+                raise BusDisconnected(f"{self.where}: not connected")
+            self.mini.enable_motors()  # the SDK pins every target to the present pose first
+            return
+        self.torque_off_sent = False
+        self.torque_off_unconfirmed = AXES
+        if self.mini is None:
+            return
+        try:
+            self.mini.disable_motors()
+            self.torque_off_sent = True
+        except ConnectionError:
+            return
+        if self._motors_disabled():
+            self.torque_off_unconfirmed = ()
+
+    def _motors_disabled(self) -> bool:
+        """Wait for a daemon status that says the motors are off (``motor_control_mode``)."""
+        deadline = time.monotonic() + self.torque_confirm_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                status = self.mini.client.get_status(wait=True, timeout=left)
+            except (TimeoutError, ConnectionError):
+                return False
+            mode = getattr(getattr(status, "backend_status", None), "motor_control_mode", None)
+            if getattr(mode, "value", mode) == "disabled":
+                return True
+
+    def health(self) -> dict[str, str]:
+        state = "ok" if self.connected else "silent"
+        return {a: state for a in AXES}
+
+    @property
+    def connected(self) -> bool:
+        return self.mini is not None and not self._lost
+
+    def link_state(self, now_s: float) -> str | None:
+        return None if self.connected else "daemon link lost"
+
+
+def _sdk_client(host: str, port: int, timeout_s: float):
+    try:
+        from reachy_mini import ReachyMini
+    except ImportError as e:
+        raise InputError(f"--robot reachy-mini: {INSTALL_HINT} ({e})") from None
+    local = host in ("localhost", "127.0.0.1", "::1")
+    return ReachyMini(
+        host=host,
+        port=port,
+        connection_mode="localhost_only" if local else "network",
+        timeout=timeout_s,
+        automatic_body_yaw=False,
+        media_backend="no_media",
+        log_level="WARNING",
+    )
+
+
+def _pct_ms(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p99": None}
+    a = np.asarray(values) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
+class ReachyMiniSink:
+    """Reachy Mini as a stream sink (see the module docstring). Pass ``bus`` to inject one."""
+
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        *,
+        bus: Bus | None = None,
+        control_hz: float = CONTROL_HZ,
+        name: str = "robot",
+        clock=time.monotonic,
+    ) -> None:
+        self.name = name
+        self.robot = None  # no servo description (the viewer draws none)
+        self.bus = bus if bus is not None else ReachyMiniBus(host, port)
+        self.mapper = ReachyMiniMapper()
+        self.control_hz = control_hz
+        self._clock = clock
+        self.controller: BusController | None = None
+        self.frames_in = 0
+        self.nonfinite_targets = 0
+        self._map_s: list[float] = []
+        self.close_error: str | None = None
+        self._opened = False
+        self._closed = False
+
+    def open(self) -> None:
+        """Connect to the daemon, read the present pose, motors on, start the control thread."""
+        if self._opened:
+            return
+        ctrl = BusController(self.bus, LIMITS, SAFETY, self.control_hz, name="reachy-mini", clock=self._clock)
+        try:
+            ctrl.start()
+        except BusError as e:
+            raise InputError(f"--robot reachy-mini: {e}") from None
+        self.controller = ctrl
+        self._opened = True
+
+    def write(self, frame: MotionFrame) -> None:
+        """Map the frame (about 0.1 ms) and queue it for the control thread; never blocks."""
+        c = self.controller
+        if c is None:
+            raise SinkFailed("reachy-mini: write before open")
+        if c.started and not c.running and c.error:
+            raise SinkFailed(f"reachy-mini: {c.error}")
+        arrival = self._clock()
+        t0 = time.perf_counter()
+        q = self.mapper.frame(frame)
+        if len(self._map_s) < 100000:
+            self._map_s.append(time.perf_counter() - t0)
+        if not np.isfinite(q).all():
+            self.nonfinite_targets += 1
+        self.frames_in += 1
+        c.push(frame.t_s, q, arrival, frame.origin_s, frame.due_s)
+
+    def close(self) -> None:
+        """Ease to neutral, motors off, disconnect (the control thread's ``finally``); joins."""
+        if self._closed:
+            return
+        self._closed = True
+        c = self.controller
+        if c is None:
+            return
+        c.stop()
+        if not c.join(SAFETY.shutdown_timeout_s + c.settle_s + TORQUE_CONFIRM_TIMEOUT_S + 3.0):
+            self.close_error = "reachy-mini: control thread did not stop"
+        elif c.error:
+            self.close_error = f"reachy-mini: {c.error}"
+        if self.close_error:
+            raise BusError(self.close_error)
+
+    def take_messages(self) -> list[str]:
+        return self.controller.take_messages() if self.controller else []
+
+    def last_command_rad(self) -> dict[str, float] | None:
+        """The latest command sent (after safety), {axis: value}; None before the first."""
+        return self.controller.last_command() if self.controller else None
+
+    def present_rad(self) -> dict[str, float]:
+        return self.controller.present() if self.controller else {}
+
+    def stats(self) -> dict:
+        s = self.controller.stats() if self.controller else None
+        if s is None:
+            return {"robot": "reachy-mini", "status": "robot reachy-mini: not started", "top_level": {}}
+        top = {
+            "bus_writes": s["bus_writes"],
+            "bus_hz": s["bus_hz"],
+            "clamped": s["clamped"],
+            "clamps": s["clamps"],
+            "limit_violations": s["limit_violations"],
+            "self_collisions_avoided": 0,
+            "faults": dict(s["faults"]),
+            "recoveries": dict(s["recoveries"]),
+            "torque_off": bool(self.controller.torque_off_ok) if not self.controller.running else False,
+            "latency_ms": {"p50": s["latency_ms"]["p50"], "p99": s["latency_ms"]["p99"]},
+        }
+        return {
+            **top,
+            "robot": "reachy-mini",
+            "status": self._status_line(s),
+            "frames_in": self.frames_in,
+            "nonfinite_targets": self.nonfinite_targets,
+            "velocity_violations": s["velocity_violations"],
+            "acceleration_violations": s["acceleration_violations"],
+            "late_frames": s["late_frames"],
+            "starved_ticks": s["starved_ticks"],
+            "watchdog_trips": s["watchdog_trips"],
+            "retarget_ms": _pct_ms(self._map_s),
+            "buses": {"reachy-mini": s},
+            "close_error": self.close_error,
+            "top_level": top,
+        }
+
+    def _status_line(self, s: dict) -> str:
+        lat = s["latency_ms"]["p50"]
+        lat_s = f"{lat:.0f}ms" if lat is not None else "-"
+        cause, phase = s["clamps"]["by_cause"], s["clamps"]["by_phase"]
+        line = (
+            f"reachy-mini {s['phase']} {s['recent_hz']:.0f}Hz lat {lat_s} clamp {s['clamped']} "
+            f"(pos {cause.get('position', 0)} vel {cause.get('velocity', 0)} "
+            f"acc {cause.get('acceleration', 0)}; "
+            f"start {phase.get('ramp', 0)} ease {phase.get('ease', 0)})"
+        )
+        if s["link"]:
+            line += f" [{s['link']}]"
+        if self.controller is not None and not self.controller.running and self.controller.error:
+            line += f" [STOPPED: {self.controller.error[:60]}]"
+        return line
