@@ -84,7 +84,17 @@ def add_arguments(p) -> None:
         "Drive a robot described by a YAML file (config/robots/*.yaml): every command passes the "
         "safety filter (limits, velocity, acceleration, start-up ramp, watchdog, shutdown to neutral).",
     )
-    g.add_argument("--robot", metavar="ROBOT.yaml", help="robot description (config/robots/*.yaml)")
+    g.add_argument(
+        "--robot",
+        metavar="ROBOT.yaml",
+        help="robot description (config/robots/*.yaml), or 'reachy-mini' for a Reachy Mini through its SDK "
+        "and daemon (pip install 'speechact[reachy]')",
+    )
+    g.add_argument(
+        "--reachy-host",
+        metavar="HOST[:PORT]",
+        help="with --robot reachy-mini: where its daemon listens (default localhost:8000)",
+    )
     g.add_argument(
         "--bus",
         metavar="SPEC",
@@ -117,6 +127,15 @@ def from_args(args) -> list:
     bus = getattr(args, "bus", None)
     faults = getattr(args, "bus_faults", None)
     calibration = getattr(args, "calibration", None)
+    reachy_host = getattr(args, "reachy_host", None)
+    if robot_path == "reachy-mini":
+        if bus or faults or calibration:
+            raise InputError("--bus/--bus-faults/--calibration do not apply to --robot reachy-mini")
+        from speechact.driver.sinks.reachy_mini import ReachyMiniSink, parse_host
+
+        return [ReachyMiniSink(*parse_host(reachy_host))]
+    if reachy_host:
+        raise InputError("--reachy-host needs --robot reachy-mini")
     if not robot_path:
         if bus or faults or calibration:
             raise InputError("--bus/--bus-faults/--calibration need --robot ROBOT.yaml")
