@@ -31,6 +31,7 @@ motors on (there is no bus watchdog on the SDK's link); stop the daemon or call 
 
 from __future__ import annotations
 
+import importlib.util
 import time
 
 import numpy as np
@@ -236,6 +237,8 @@ class ReachyMiniSink:
     ) -> None:
         self.name = name
         self.robot = None  # no servo description (the viewer draws none)
+        if bus is None and importlib.util.find_spec("reachy_mini") is None:
+            raise InputError(f"--robot reachy-mini: {INSTALL_HINT}")  # before anything starts
         self.bus = bus if bus is not None else ReachyMiniBus(host, port)
         self.mapper = ReachyMiniMapper()
         self.control_hz = control_hz
