@@ -99,7 +99,7 @@ def test_eval_model_mode_checks_inputs_then_needs_the_runtime(tmp_path, capsys, 
     data.mkdir()
     for ext in (".npz", ".wav"):
         (data / ("2_scott_0_1_1" + ext)).write_bytes(TAKE1.with_suffix(ext).read_bytes())
-    monkeypatch.setattr(evaluate, "RUNTIME_MODULE", "speechact.model.no_such_runtime")
+    monkeypatch.setattr(evaluate.generator, "RUNTIME_MODULE", "speechact.model.no_such_runtime")
     rc = main(["eval", "--model", str(tmp_path / "model"), "--data", str(data), "--clip-s", "1"])
     _one_line_error(capsys, rc, 3, "not built yet", "no_such_runtime")
 

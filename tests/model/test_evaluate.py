@@ -129,10 +129,11 @@ def test_dataset_mode_with_an_injected_generator(flat_data):
 def test_dataset_mode_without_runtime_is_not_built(flat_data, tmp_path, monkeypatch):
     model = tmp_path / "model"
     model.mkdir()
-    monkeypatch.setattr(evaluate, "RUNTIME_MODULE", "speechact.model.no_such_runtime")
+    lookup = evaluate.generator  # the module whose RUNTIME_MODULE the runtime lookup reads
+    monkeypatch.setattr(lookup, "RUNTIME_MODULE", "speechact.model.no_such_runtime")
     with pytest.raises(NotBuiltError, match="not built yet"):
         evaluate.evaluate_dataset(flat_data, model_dir=model, clip_s=1.0, progress=False)
-    monkeypatch.setattr(evaluate, "RUNTIME_MODULE", "speechact.model.metrics")  # a module without it
+    monkeypatch.setattr(lookup, "RUNTIME_MODULE", "speechact.model.metrics")  # a module without it
     with pytest.raises(NotBuiltError, match="generate_offline"):
         evaluate.evaluate_dataset(flat_data, model_dir=model, clip_s=1.0, progress=False)
     with pytest.raises(InputError, match="model directory not found"):
