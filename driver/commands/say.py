@@ -61,7 +61,14 @@ def register(sub) -> None:
     o = p.add_argument_group("output")
     o.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
     o.add_argument("--fast", action="store_true", help="do not pace in real time (with --record, no robot)")
-    o.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of stream time")
+    o.add_argument(
+        "--duration-s",
+        "--duration",  # the old spelling, kept as an alias
+        dest="duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of stream time",
+    )
     o.add_argument(
         "--record",
         metavar="OUT.npz|OUT.bvh",

@@ -47,7 +47,14 @@ def register(sub) -> None:
     )
     src.add_argument("--fast", action="store_true", help="do not pace files in real time")
     src.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
-    src.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of stream time")
+    src.add_argument(
+        "--duration-s",
+        "--duration",  # the old spelling, kept as an alias
+        dest="duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of stream time",
+    )
     add_model_arguments(p)
     o = p.add_argument_group("output")
     o.add_argument(
@@ -76,7 +83,7 @@ def build_source(args):
 def check_pacing(args) -> None:
     """Option checks shared by stream and say."""
     if args.duration is not None and args.duration <= 0:
-        raise InputError(f"--duration must be > 0 seconds, got {args.duration}")
+        raise InputError(f"--duration-s must be > 0 seconds, got {args.duration}")
     if args.fast and getattr(args, "robot", None):
         raise InputError(
             "--fast with --robot: the file would play faster than real time and the robot would chase "

@@ -316,15 +316,18 @@ class WebSocketSink:
 
     @property
     def url(self) -> str:
+        """The WebSocket URL clients connect to (after ``open``)."""
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}/"
 
     @property
     def http_url(self) -> str:
+        """The HTTP URL of the served page (with ``static_dir``)."""
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}/"
 
     def open(self) -> None:
+        """Start the server thread and wait until it listens; ``InputError`` when it cannot."""
         if self.skeleton is None:
             self.skeleton = default_skeleton()
         self._hello_base = hello_message(
@@ -381,6 +384,7 @@ class WebSocketSink:
             self.frames_lost_closed += 1
 
     def close(self) -> None:
+        """Stop the server (clients get up to FLUSH_TIMEOUT_S for queued frames); idempotent."""
         if self._thread is None:
             return
         self._request_stop()
@@ -390,6 +394,7 @@ class WebSocketSink:
         self._thread = None
 
     def stats(self) -> dict:
+        """Counters: clients, frames in, messages sent, drops, refusals, HTTP requests."""
         clients = list(self._clients)
         sent = self._sent_gone + sum(c.sent for c in clients)
         dropped = self._dropped_gone + sum(c.dropped for c in clients)
