@@ -174,3 +174,25 @@ def test_chain_errors_name_the_link_or_joint():
     floating = ODD_URDF.replace('name="j4" type="revolute"', 'name="j4" type="floating"')
     with pytest.raises(InputError, match="'j4': type 'floating' is not supported"):
         Chain(load_yourdfpy(floating), "base", "tip")
+
+
+def test_the_example_urdf_arms_are_the_assumed_arm_of_the_direction_mapping():
+    """FK of the example URDF = ``retarget.arm_rotation`` (SMPL-X axes -> REP 103), both arms:
+    what lets benchmarks compare the direction mapping and IK on it (and reuse robot_fidelity)."""
+    from speechact.retarget_robot.ik import SMPL_TO_REP103
+    from speechact.retarget_robot.retarget import MIRROR_X, arm_rotation
+    from speechact.retarget_robot.urdf import load_urdf
+
+    model = load_urdf(EXAMPLE_URDF)
+    down = np.array([0.0, -1.0, 0.0])
+    rng = np.random.default_rng(5)
+    for side, mirror in (("l", np.eye(3)), ("r", MIRROR_X)):
+        links = (f"{side}_shoulder_link", f"{side}_forearm_link", f"{side}_hand_link")
+        chain = Chain(model, model.root, links[-1], links)
+        for q in random_q(chain, rng, 30):
+            s, e, w = chain.points(q)
+            r_upper, r_fore = arm_rotation(*q)
+            u = SMPL_TO_REP103 @ mirror @ r_upper @ down
+            f = SMPL_TO_REP103 @ mirror @ r_fore @ down
+            np.testing.assert_allclose((e - s) / np.linalg.norm(e - s), u, atol=1e-12)
+            np.testing.assert_allclose((w - e) / np.linalg.norm(w - e), f, atol=1e-12)
