@@ -10,8 +10,17 @@ face stage's ``mouth_open`` the page opens the jaw to at least
 own jaw barely moves). Served once by the viewer as ``/body.json`` (the layout, bind skeleton
 and hand mean) and ``/body.bin`` (the arrays, little-endian).
 
-Robot links (``robot_links(robot)``): the description has no link geometry (no URDF yet), only
-each servo's source in the SMPL-X pose; that fixes the kinematic chain. A neck group
+Robot links (``robot_links(robot)``). With a URDF (``urdf:`` in the description) the links are
+the URDF's: its tree, joint origins and axes, and its visual boxes, cylinders and spheres (meshes
+are not drawn; a link without primitives gets a thin rod to each child joint so the chain stays
+visible). The URDF's frame (x forward, y left, z up) is turned into the viewer's (x = the
+robot's left, y up, z forward), the rest pose's rotations are folded into each link's offset and
+axis (the page composes translations and joint rotations only: see ``_urdf_links``), and the
+robot stands on the floor (its lowest rest-pose point at y = 0). Each URDF joint's angle is the
+servo's commanded angle (gain 1); URDF joints the description does not drive stay at 0.
+
+Without a URDF the description has no link geometry, only each servo's source in the SMPL-X
+pose; that fixes the kinematic chain. A neck group
 (``rotation: [Neck, Head]``) becomes a head on revolute joints applied in the Euler order of
 the source, a ``[Jaw]`` joint a lower jaw on the head, ``direction`` joints a shoulder
 (pitch, roll, yaw) and an elbow with the axes of ``retarget_robot.retarget.arm_rotation``
@@ -220,9 +229,246 @@ def _dims() -> dict:
     }
 
 
+# The URDF frame (x forward, y left, z up) in the viewer's axes (x left, y up, z forward).
+URDF_TO_VIEWER = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+URDF_ROD_RADIUS_M = 0.012  # drawn between the joints of a link that has no primitive shapes
+
+
+def _axis_angle_matrix(axis, angle: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=np.float64)
+    n = float(np.linalg.norm(a))
+    if n < 1e-12 or angle == 0.0:
+        return np.eye(3)
+    x, y, z = a / n
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def _rotation_axis_angle(r: np.ndarray) -> tuple[list[float], float]:
+    """(unit axis, angle rad) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    v = Rotation.from_matrix(r).as_rotvec()
+    a = float(np.linalg.norm(v))
+    return ([float(c) for c in v / a] if a > 1e-12 else [1.0, 0.0, 0.0]), a
+
+
+def _axis_aligned(r: np.ndarray) -> bool:
+    return bool(np.allclose(np.abs(r), np.round(np.abs(r)), atol=1e-3))  # 1e-3: rpy="1.5708 0 0"
+
+
+def _urdf_links(robot) -> dict:
+    """The viewer chain of a URDF-backed description.
+
+    The page poses a link as ``T_parent @ translate(xyz) @ rotate(axis, gain * (cmd - offset))``,
+    with no fixed rotations. A URDF link's frame is ``T_parent @ origin @ rotate(axis, q)``. With
+    ``A`` = each link's rotation in the rest pose (all joints 0), the node frame ``T A^-1`` (lined
+    up with the viewer's axes at rest) obeys ``N_child = N_parent @ translate(A_parent p_origin)
+    @ rotate(A_child axis, q)``: so ``xyz = A_parent p_origin``, ``axis = A_child axis`` and shapes
+    are placed by ``A_child`` times their URDF origin. A shape that this leaves turned (not along
+    the viewer's axes) hangs under a link that holds the turn as a joint nobody commands (its
+    ``neutral_rad`` is the angle, the ``joint`` name starts with ``fixed:``).
+    """
+    u = robot.urdf
+    rest = u.fk_batch(np.zeros((1, 0)), [])[0]  # (L, 4, 6), URDF frame
+    a = {link: URDF_TO_VIEWER @ rest[k, :3, :3] for k, link in enumerate(u.links)}
+    driven = {j.name: j for j in robot.joints}
+    links: list[dict] = []
+    index: dict[str, int] = {}
+    points: list[np.ndarray] = []  # rest-pose points in the viewer frame, for the floor and size
+
+    def rnd(v, n=6):  # micrometres: the JSON stays small, the shape exact to the eye
+        return [round(float(c), n) for c in v]
+
+    def add(entry: dict) -> int:
+        links.append(entry)
+        return len(links) - 1
+
+    def turned(parent_i: int, name: str, r: np.ndarray) -> int:
+        axis, angle = _rotation_axis_angle(r)
+        return add(
+            {
+                "name": name,
+                "parent": parent_i,
+                "xyz": [0.0, 0.0, 0.0],
+                "joint": f"fixed:{name}",
+                "axis": axis,
+                "gain": 1.0,
+                "offset_rad": 0.0,
+                "neutral_rad": angle,
+            }
+        )
+
+    def shape_entry(shape, r: np.ndarray, center: np.ndarray) -> dict | None:
+        """A viewer shape (node axes) for a URDF primitive turned by r; None if r is not axis-aligned."""
+        if not _axis_aligned(r):
+            return None
+        c = rnd(center, 6)
+        if shape.kind == "sphere":
+            return {"type": "sphere", "radius": round(shape.radius, 6), "center": c}
+        if shape.kind == "box":
+            size = np.abs(r) @ np.asarray(shape.size)
+            return {"type": "box", "size": rnd(size, 6), "center": c}
+        if shape.kind == "cylinder":
+            along = np.abs(r[:, 2])  # the cylinder's axis (its z) in node axes
+            if along[1] > 0.5:
+                return {
+                    "type": "cylinder",
+                    "radius": round(shape.radius, 6),
+                    "length": round(shape.length, 6),
+                    "center": c,
+                }
+            size = np.full(3, 2 * shape.radius)
+            size[int(np.argmax(along))] = shape.length
+            return {"type": "box", "size": rnd(size, 6), "center": c}
+        return None
+
+    for k, link in enumerate(u.links):
+        pj = u.parent_joint.get(link)
+        if pj is None:
+            entry = {"name": link, "parent": -1, "xyz": [0.0, 0.0, 0.0]}
+        else:
+            entry = {"name": link, "parent": index[pj.parent], "xyz": rnd(a[pj.parent] @ pj.origin[:3, 3])}
+            if pj.rotary or pj.type == "prismatic":
+                lead, gain, off = pj.name, 1.0, 0.0
+                if pj.mimic is not None:
+                    lead, gain, off = pj.mimic
+                j = driven.get(lead)
+                entry.update(
+                    joint=lead if j is not None else f"urdf:{lead}",
+                    axis=rnd(a[link] @ pj.axis, 9),
+                    gain=float(gain),
+                    offset_rad=float(-off / gain) + 0.0 if gain else 0.0,
+                    neutral_rad=float(j.neutral_rad) if j is not None else 0.0,
+                )
+                if pj.type == "prismatic":
+                    entry["prismatic"] = True
+        index[link] = add(entry)
+        world = URDF_TO_VIEWER @ rest[k, :3, 3]
+        points.append(world)
+        shapes = list(u.visuals[link]) or []
+        drawn = 0
+        for n, shape in enumerate(shapes):
+            if shape.kind == "mesh":
+                continue
+            r_shape = a[link] @ shape.origin[:3, :3]  # the shape's axes in node axes
+            center = a[link] @ shape.origin[:3, 3]
+            holder = index[link]
+            se = shape_entry(shape, r_shape, center)
+            if se is None:  # turned: a child holds the rotation, the shape at its origin
+                # (a cylinder's axis, its z, on the holder's y: the page's cylinders stand on y)
+                r_hold = (
+                    r_shape @ _axis_angle_matrix((1.0, 0.0, 0.0), np.pi / 2)
+                    if shape.kind == "cylinder"
+                    else r_shape
+                )
+                holder = turned(index[link], f"{link}:shape{n}", r_hold)
+                links[holder]["xyz"] = rnd(center)
+                if shape.kind == "cylinder":
+                    se = {
+                        "type": "cylinder",
+                        "radius": round(shape.radius, 6),
+                        "length": round(shape.length, 6),
+                    }
+                    se["center"] = [0.0, 0.0, 0.0]
+                else:
+                    se = shape_entry(shape, np.eye(3), np.zeros(3))
+            if shape.rgba is not None:
+                se["rgba"] = rnd(shape.rgba, 3)
+            if "shape" in links[holder]:
+                holder = add({"name": f"{link}:shape{n}", "parent": holder, "xyz": [0.0, 0.0, 0.0]})
+            links[holder]["shape"] = se
+            drawn += 1
+            ext = _shape_extent(se)
+            if holder != index[link] and links[holder].get("joint", "").startswith("fixed:"):
+                ext = np.full(3, float(np.linalg.norm(ext)))  # turned: a bound, whatever the turn
+            points.extend([world + center - ext, world + center + ext])
+        if not drawn:  # rods to the child joints keep a mesh-only or empty link visible
+            for cj in (j for j in u.joints.values() if j.parent == link):
+                d = a[link] @ cj.origin[:3, 3]
+                length = float(np.linalg.norm(d))
+                if length < 1e-4:
+                    continue
+                holder = index[link]
+                if not np.allclose(np.abs(d / length), [0, 1, 0], atol=1e-6):
+                    holder = turned(
+                        holder, f"{link}:rod:{cj.name}", _rotation_between((0.0, 1.0, 0.0), d / length)
+                    )
+                    se = {"type": "cylinder", "radius": URDF_ROD_RADIUS_M, "length": round(length, 6)}
+                    se["center"] = [0.0, round(length / 2, 6), 0.0]
+                else:
+                    se = {"type": "cylinder", "radius": URDF_ROD_RADIUS_M, "length": round(length, 6)}
+                    se["center"] = rnd(d / 2, 6)
+                if "shape" in links[holder]:
+                    holder = add({"name": f"{link}:rod:{cj.name}", "parent": holder, "xyz": [0.0, 0.0, 0.0]})
+                links[holder]["shape"] = se
+    pts = np.array(points)
+    lift = -float(pts[:, 1].min())
+    links[0]["xyz"] = [0.0, round(lift, 6), 0.0]
+    return {
+        "schema": ROBOT_SCHEMA,
+        "version": SCHEMA_VERSION,
+        "name": robot.name,
+        "urdf": u.name,
+        "links": links,
+        "joints": [j.name for j in robot.joints],
+        "undriven": [j.name for j in robot.joints if j.source is None],
+        "height_m": round(float(pts[:, 1].max()) + lift, 3),
+        "width_m": round(float(np.ptp(pts[:, 0])), 3),
+    }
+
+
+def _rotation_between(a, b) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    if np.linalg.norm(v) < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 0.0, 1.0])
+        return _axis_angle_matrix(perp, np.pi)
+    return _axis_angle_matrix(v, float(np.arctan2(np.linalg.norm(v), c)))
+
+
+def _shape_extent(shape: dict) -> np.ndarray:
+    """Half extents (m) of a viewer shape, in its node's axes."""
+    if shape["type"] == "box":
+        return np.asarray(shape["size"], dtype=np.float64) / 2
+    if shape["type"] == "cylinder":
+        return np.array([shape["radius"], shape["length"] / 2, shape["radius"]])
+    return np.full(3, shape["radius"])
+
+
+def pose_links(chain: dict, commands: dict | None = None) -> np.ndarray:
+    """World transforms (L, 4, 4) of a ``robot_links`` chain's links for joint commands (rad),
+    as the page poses them: ``T_parent @ translate(xyz) @ rotate(axis, gain * (cmd - offset))``
+    (a ``prismatic`` link slides along its axis instead); a joint without a command is at its
+    ``neutral_rad``. Viewer frame, y up, the robot's base on the floor."""
+    commands = commands or {}
+    out = np.empty((len(chain["links"]), 4, 4))
+    for i, link in enumerate(chain["links"]):
+        t = np.eye(4) if link["parent"] < 0 else out[link["parent"]].copy()
+        t[:3, 3] = t[:3, 3] + t[:3, :3] @ np.asarray(link["xyz"], dtype=np.float64)
+        if "joint" in link:
+            cmd = commands.get(link["joint"], link["neutral_rad"])
+            v = link["gain"] * (float(cmd) - link["offset_rad"])
+            if link.get("prismatic"):
+                t[:3, 3] = t[:3, 3] + t[:3, :3] @ (v * np.asarray(link["axis"], dtype=np.float64))
+            else:
+                t[:3, :3] = t[:3, :3] @ _axis_angle_matrix(link["axis"], v)
+        out[i] = t
+    return out
+
+
 def robot_links(robot) -> dict:
     """The drawable kinematic chain of a ``retarget_robot.description.Robot`` (see module doc)."""
     from speechact.retarget_robot.description import DirectionSource, RotationSource
+
+    if getattr(robot, "urdf", None) is not None:
+        return _urdf_links(robot)
 
     dims = _dims()
     links: list[dict] = []
@@ -389,4 +635,4 @@ def robot_models(robot_sinks) -> dict:
     return out
 
 
-__all__ = ["body_mesh", "body_routes", "robot_links", "robot_models"]
+__all__ = ["body_mesh", "body_routes", "pose_links", "robot_links", "robot_models"]
