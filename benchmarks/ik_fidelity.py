@@ -22,13 +22,19 @@ dependency) on the same URDF chains: wrist position h* and forearm axis as its t
 one end-effector frame: position plus one axis), from the previous frame's answer, and reports
 its cost per arm-frame and its errors on those frames, with ours on the same frames.
 
+``--variant roll-first``: the example robot with each shoulder's first two joints swapped (roll
+about the forward axis first, then pitch: a common humanoid layout that the direction mapping's
+assumed arm, pitch first, does not have), written to a temporary folder: the direction mapping
+then commands the right angles to the wrong joints' order, IK solves the robot it is given.
+
 ``--filter``: also stream each take through the safety filter as ``benchmarks/robot_fidelity.py``
 does (its ``run_one``: latency L, 100 Hz Supervisor, trajectory following) for both mappings and
 report its ``retarget`` / ``limits`` / ``commanded`` rows; that benchmark's FK is the assumed arm
 chain (``retarget.arm_rotation``), which the example URDF's arms reproduce exactly
 (tests/retarget_robot/test_kinematics.py checks it), so use it with the example robot only.
 
-    python benchmarks/ik_fidelity.py [--robot R.yaml] [--takes ...] [--ikpy 900] [--filter]
+    python benchmarks/ik_fidelity.py [--robot R.yaml | --variant roll-first] [--takes ...]
+        [--ikpy 900] [--filter]
 
 Prints one JSON line per take.
 """
@@ -67,6 +73,40 @@ def load_pair(path: Path | None):
     with_ik = {**raw, "ik": raw.get("ik") or IK_SECTION}
     without = {k: v for k, v in raw.items() if k != "ik"}
     return robot_from_dict(with_ik, path=path), robot_from_dict(without, path=path)
+
+
+def roll_first_urdf(text: str) -> str:
+    """The example URDF with every arm's shoulder pitch and roll swapped in the chain: the first
+    joint (at the shoulder) becomes the roll joint (its axis, limits and name), the second the
+    pitch joint. Same links, same lengths."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(text)
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    for side in ("l", "r"):
+        a, b = joints[f"{side}_shoulder_pitch"], joints[f"{side}_shoulder_roll"]
+        for tag in ("axis", "limit"):
+            ea, eb = a.find(tag), b.find(tag)
+            ea.attrib, eb.attrib = dict(eb.attrib), dict(ea.attrib)
+        a.set("name", f"{side}_shoulder_roll")
+        b.set("name", f"{side}_shoulder_pitch")
+    return ET.tostring(root, encoding="unicode")
+
+
+def variant_description(name: str, folder: Path) -> Path:
+    """Write the example description with the variant URDF into ``folder``; its YAML path."""
+    src = example_robot_path("urdf_upper_body")
+    raw = load_yaml_file(src, what="robot description")
+    urdf_src = (src.parent / raw["urdf"]).resolve()
+    if name != "roll-first":
+        raise SystemExit(f"--variant: unknown variant {name!r} (known: roll-first)")
+    (folder / "variant.urdf").write_text(roll_first_urdf(urdf_src.read_text()))
+    import yaml
+
+    raw = {**raw, "name": f"{raw['name']}_{name}", "urdf": "variant.urdf"}
+    path = folder / "variant.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -283,11 +323,18 @@ def main(argv=None) -> int:
         action="store_true",
         help="also the commanded angles after the safety filter (example robot)",
     )
+    p.add_argument("--variant", choices=("roll-first",), default=None, help="a variant of the example robot")
     args = p.parse_args(argv)
-    robot, plain = load_pair(args.robot)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = variant_description(args.variant, Path(tmp)) if args.variant else args.robot
+        robot, plain = load_pair(path)
     for take in args.takes:
         row = run_take(robot, plain, load_body_poses(DATA / take), args)
         row["take"] = take
+        if args.variant:
+            row["variant"] = args.variant
         print(json.dumps(row), flush=True)
     return 0
 

@@ -260,3 +260,42 @@ def test_ik_needs_a_urdf_and_plain_servo_angles():
     with pytest.raises(InputError, match="needs the robot's kinematics"):
         parse_ik_section(IK_SECTION, type("NoUrdf", (), {"urdf": None})())
     assert robot.ik == ()
+
+
+def roll_first_urdf(text: str) -> str:
+    """The example URDF with each shoulder's first two joints swapped (roll, then pitch): a layout
+    the direction mapping does not assume (benchmarks/ik_fidelity.py --variant roll-first)."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(text)
+    joints = {j.get("name"): j for j in root.iter("joint")}
+    for side in ("l", "r"):
+        a, b = joints[f"{side}_shoulder_pitch"], joints[f"{side}_shoulder_roll"]
+        for tag in ("axis", "limit"):
+            ea, eb = a.find(tag), b.find(tag)
+            ea.attrib, eb.attrib = dict(eb.attrib), dict(ea.attrib)
+        a.set("name", f"{side}_shoulder_roll")
+        b.set("name", f"{side}_shoulder_pitch")
+    return ET.tostring(root, encoding="unicode")
+
+
+def test_ik_solves_an_arm_the_direction_mapping_does_not_assume(tmp_path):
+    raw, path = example_raw()
+    (tmp_path / "roll_first.urdf").write_text(roll_first_urdf((path.parent / raw["urdf"]).read_text()))
+    robot = robot_from_dict({**raw, "urdf": "roll_first.urdf", "ik": IK_SECTION}, path=tmp_path / "r.yaml")
+    chain = arm_chain(robot, "l")
+    assert chain.joint_names[:2] == ("l_shoulder_roll", "l_shoulder_pitch")
+    poses = take_clip("2_scott_0_1_1_body.npz", 300)
+    rt = Retargeter(robot)
+    q = np.array([rt(p) for p in poses])
+    names = list(robot.joint_names)
+    idx = [names.index(n) for n in chain.joint_names]
+    ur, fr = segments(chain, q[:, idx])
+    uh, fh = human_segments(rt, poses, "left")
+    lo = np.array([robot.joint(n).min_rad for n in chain.joint_names])
+    hi = np.array([robot.joint(n).max_rad for n in chain.joint_names])
+    free = ~((q[:, idx] <= lo + 1e-9) | (q[:, idx] >= hi - 1e-9)).any(axis=1)
+    assert free.mean() > 0.9
+    assert (
+        np.percentile(angle_deg(ur, uh)[free], 99) < 1.0 and np.percentile(angle_deg(fr, fh)[free], 99) < 1.0
+    )
