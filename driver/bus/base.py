@@ -230,19 +230,6 @@ class Bus(ABC):
         them at the next ``poll`` (a driver that can ask the servo why; default: nothing)."""
         return None
 
-    def _reopen_for_torque_off(self) -> bool:
-        """Before the last torque-off: one attempt, no waiting, to reopen a link that was lost
-        (a replugged adapter; a CAN bus that went quiet still carries frames to motors that
-        cannot answer). For buses with ``_connect`` / ``_connected`` / ``_closed``; True if the
-        link is there. Resets ``torque_off_sent``."""
-        self.torque_off_sent = False
-        if not self._connected and not self._closed:
-            try:
-                self._connect()
-            except BusDisconnected:
-                pass
-        return self._connected
-
     @abstractmethod
     def health(self) -> dict[str, str]:
         """{joint: "ok" | "silent" | error names} for the status line and the stats."""

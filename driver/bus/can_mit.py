@@ -24,7 +24,6 @@ passive) or the motor is disabled (``FF..FD``).
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,21 +31,21 @@ from dataclasses import dataclass
 import can
 
 from speechact.driver.bus.base import (
-    Bus,
     BusDisconnected,
     BusError,
     BusTimeout,
     CorruptReply,
-    ReconnectTimer,
     ServoError,
 )
+from speechact.driver.bus.servo_bus import ServoBus, ServoRecord, ServoState
+from speechact.model.errors import InputError
 from speechact.retarget_robot.actuators import (
     DAMIAO_STATES,
     MIT_ENTER,
     MIT_EXIT,
+    MIT_MODELS,
     MIT_REPLY_FORMATS,
     MIT_ZERO,
-    MitModel,
     pack_mit_command,
     unpack_mit_reply,
 )
@@ -57,36 +56,30 @@ TORQUE_OFF_ROUNDS = 3  # exit-MIT-mode rounds at shutdown
 IO_ERRORS = (can.CanError, OSError, ValueError)
 
 
-@dataclass
-class _Motor:
-    joint: JointConfig
-    model: MitModel
+@dataclass(kw_only=True)
+class _Motor(ServoRecord):
     reply_id: int
     key: int  # the id as it appears in the reply's first byte
-    state: str = "ok"  # ok | silent | error
     misses: int = 0
     p_rad: float | None = None
     v_rad_s: float = 0.0
     t_nm: float = 0.0
     fault_code: int | None = None
     last_reply_s: float = 0.0
-    next_probe_s: float = 0.0
     target_rad: float | None = None
     fresh: bool = False
 
-    @property
-    def name(self) -> str:
-        return self.joint.name
 
-    @property
-    def id(self) -> int:
-        return self.joint.id
-
-
-class CanMitBus(Bus):
-    """The motors of one CAN bus in MIT mode. ``interface``/``channel`` override the description's."""
+class CanMitBus(ServoBus):
+    """The motors of one CAN bus in MIT mode. ``interface``/``channel`` override the description's;
+    the lifecycle (open, reconnect, give up, torque off within a time limit, close) is ``ServoBus``'s."""
 
     kind = "can"
+    default_probe_interval_s = 0.3
+    link_word = "CAN"
+    lost_phrase = "no answer"
+    io_lost_word = "interface error"
+    io_errors = IO_ERRORS
 
     def __init__(
         self,
@@ -98,16 +91,10 @@ class CanMitBus(Bus):
         bitrate: int | None = None,
         reply_timeout_ms: float | None = None,
         retries: int = 3,
-        probe_interval_s: float = 0.3,
         vanish_s: float = 0.5,
-        reconnect_interval_s: float = 0.25,
-        reconnect_timeout_s: float = 5.0,
-        clock=time.monotonic,
+        **lifecycle,
     ) -> None:
-        super().__init__()
-        if cfg.kind != "can":
-            raise ValueError(f"bus {cfg.name!r} is {cfg.kind}, not can")
-        self.cfg = cfg
+        super().__init__(cfg, **lifecycle)
         self.interface = interface or cfg.interface
         self.channel = channel or cfg.channel
         self.bitrate = int(bitrate or cfg.bitrate)
@@ -116,110 +103,87 @@ class CanMitBus(Bus):
         ) / 1000.0
         self.timeout_ticks = cfg.timeout_ticks
         self.retries = max(1, retries)
-        self.probe_interval_s = probe_interval_s
         self.vanish_s = vanish_s
-        self._clock = clock
-        self._reconnect = ReconnectTimer(reconnect_interval_s, reconnect_timeout_s, clock)
-        self._motors: dict[str, _Motor] = {}
+        motors = []
         self._by_reply: dict[tuple[int, int], _Motor] = {}
         for j in joints:
-            m = j.model
-            assert isinstance(m, MitModel)
-            key = j.id & (0xF if m.reply == "damiao" else 0xFF)
-            mot = _Motor(j, m, j.mit_reply_id, key)
-            self._motors[j.name] = mot
+            self._check_model(j, "mit")
+            key = j.id & (0xF if j.model.reply == "damiao" else 0xFF)
+            mot = _Motor(joint=j, model=j.model, reply_id=j.mit_reply_id, key=key)
+            motors.append(mot)
             self._by_reply[(mot.reply_id, key)] = mot
-        self.joint_names = tuple(self._motors)
-        self.servo_ids = tuple(x.id for x in self._motors.values())
-        self._lock = threading.RLock()
+        self._add_servos(motors)
+        self._motors: dict[str, _Motor] = self._servos
         self._can: can.BusABC | None = None
-        self._connected = False
-        self._torque = False
         self._entered = False
-        self._closed = False
         self.stats = {"rounds": 0, "frames_sent": 0, "replies": 0, "late_or_stray": 0}
 
-    # ----------------------------------------------------------------- connection
+    @property
+    def link_name(self) -> str:
+        return f"CAN {self.interface}:{self.channel}"
+
+    # ----------------------------------------------------------------- the link
     def _connect(self) -> None:
         try:
             self._can = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as e:
-            raise BusDisconnected(f"CAN {self.interface}:{self.channel}: cannot open ({e})") from None
+            raise BusDisconnected(f"{self.link_name}: cannot open ({e})") from None
         self._connected = True
 
-    def _drop(self) -> None:
+    def _disconnect(self) -> None:
         bus, self._can = self._can, None
-        self._connected = False
         if bus is not None:
             try:
                 bus.shutdown()
             except IO_ERRORS:
                 pass
 
-    def _lost(self, why: str) -> None:
-        if self._connected:
-            self.log.fault(BusDisconnected(f"CAN {self.interface}:{self.channel}: {why}"))
-            self._reconnect.lost()
-        self._drop()
+    def _link(self) -> can.BusABC:
+        if self._can is None:
+            raise BusDisconnected(f"{self.link_name}: not connected")
+        return self._can
 
-    @property
-    def connected(self) -> bool:
-        return self._connected
-
-    def open(self) -> None:
-        """Open the interface, enter MIT mode on every motor (zero gains), read their states."""
-        with self._lock:
-            self._closed = False
-            self._connect()
-            try:
-                missing = []
-                for mot in self._motors.values():
-                    if not self._enter(mot, self.retries):
-                        missing.append(f"{mot.name} (id {mot.id})")
-                if missing:
-                    raise BusTimeout(
-                        f"CAN {self.interface}:{self.channel}: no answer from {', '.join(missing)}; "
-                        "check power, bitrate, ids and termination"
-                    )
-                bad = [m for m in self._motors.values() if m.fault_code is not None]
-                if bad:
-                    m = bad[0]
-                    name = DAMIAO_STATES.get(m.fault_code, f"error_{m.fault_code:#x}")
-                    raise ServoError(
-                        f"joint {m.name!r} id {m.id}: motor reports {name}",
-                        bits=m.fault_code,
-                        names=[name],
-                        joint=m.name,
-                        servo_id=m.id,
-                    )
-                self._entered = True
-                self._torque = False
-                self._round({n: m.p_rad for n, m in self._motors.items()})
-            except BaseException:
-                self._drop()
-                raise
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-            self._drop()
+    def _handshake(self) -> None:
+        """Enter MIT mode on every motor (zero gains), read their states; a motor that does not
+        answer -> ``BusTimeout``, one that reports an error state -> ``ServoError``."""
+        missing = []
+        for mot in self._motors.values():
+            if not self._enter(mot, self.retries):
+                missing.append(f"{mot.name} (id {mot.id})")
+        if missing:
+            raise BusTimeout(
+                f"{self.link_name}: no answer from {', '.join(missing)}; "
+                "check power, bitrate, ids and termination"
+            )
+        bad = [m for m in self._motors.values() if m.fault_code is not None]
+        if bad:
+            m = bad[0]
+            name = DAMIAO_STATES.get(m.fault_code, f"error_{m.fault_code:#x}")
+            raise ServoError(
+                f"joint {m.name!r} id {m.id}: motor reports {name}",
+                bits=m.fault_code,
+                names=[name],
+                joint=m.name,
+                servo_id=m.id,
+            )
+        self._entered = True
+        self._round({n: m.p_rad for n, m in self._motors.items()})
 
     # ----------------------------------------------------------------- frames
     def _send(self, mot: _Motor, data: bytes) -> None:
-        assert self._can is not None
-        self._can.send(can.Message(arbitration_id=mot.id, data=data, is_extended_id=False), timeout=0.01)
+        self._link().send(can.Message(arbitration_id=mot.id, data=data, is_extended_id=False), timeout=0.01)
         self.stats["frames_sent"] += 1
 
     def _collect(self, want: set[str], timeout_s: float) -> set[str]:
         """Read replies until every joint in ``want`` answered or ``timeout_s``; returns who answered."""
         got: set[str] = set()
         deadline = self._clock() + timeout_s
-        assert self._can is not None
+        link = self._link()
         while got != want:
             left = deadline - self._clock()
             if left <= 0:
                 break
-            msg = self._can.recv(timeout=left)
+            msg = link.recv(timeout=left)
             if msg is None:
                 break
             mot = self._decode(msg)
@@ -262,8 +226,8 @@ class CanMitBus(Bus):
         if fault is not None and fault != "comm_lost":
             if mot.fault_code != r.state:
                 mot.fault_code = r.state
-                if mot.state != "error":
-                    mot.state = "error"
+                if mot.state != ServoState.ERROR:
+                    mot.state = ServoState.ERROR
                     mot.next_probe_s = self._clock() + self.probe_interval_s
                     self.log.fault(
                         ServoError(
@@ -291,14 +255,14 @@ class CanMitBus(Bus):
 
     def _command(self, mot: _Motor, p_rad: float) -> bytes:
         j = mot.joint
-        kp, kd = (j.kp or 0.0, j.kd or 0.0) if self._torque else (0.0, 0.0)
+        kp, kd = (j.kp or 0.0, j.kd or 0.0) if self._torque_wanted else (0.0, 0.0)
         return pack_mit_command(mot.model, p_rad, 0.0, kp, kd, 0.0)
 
     def _drain_late(self) -> None:
         """Replies still queued from earlier rounds arrived after their round's timeout."""
-        assert self._can is not None
+        link = self._link()
         while True:
-            msg = self._can.recv(timeout=0.0)
+            msg = link.recv(timeout=0.0)
             if msg is None:
                 return
             mot = self._decode(msg)
@@ -312,7 +276,7 @@ class CanMitBus(Bus):
         want = set()
         for name, p in positions.items():
             mot = self._motors[name]
-            if mot.state != "ok":
+            if mot.state != ServoState.OK:
                 continue
             if p is None:
                 p = mot.p_rad if mot.p_rad is not None else 0.0
@@ -325,8 +289,8 @@ class CanMitBus(Bus):
         for name in want - got:
             mot = self._motors[name]
             mot.misses += 1
-            if mot.misses >= self.timeout_ticks and mot.state == "ok":
-                mot.state = "silent"
+            if mot.misses >= self.timeout_ticks and mot.state == ServoState.OK:
+                mot.state = ServoState.SILENT
                 mot.next_probe_s = self._clock() + self.probe_interval_s
                 self.log.fault(
                     BusTimeout(
@@ -345,7 +309,7 @@ class CanMitBus(Bus):
             try:
                 self._round(dict(positions))
             except IO_ERRORS as e:
-                self._lost(f"interface error ({type(e).__name__}: {e})")
+                self._io_lost(e)
 
     def read_positions(self) -> dict[str, float]:
         """The motors' positions from this round's replies (a query round if none is fresh)."""
@@ -356,137 +320,76 @@ class CanMitBus(Bus):
                 try:
                     self._round({n: m.target_rad for n, m in self._motors.items()})
                 except IO_ERRORS as e:
-                    self._lost(f"interface error ({type(e).__name__}: {e})")
+                    self._io_lost(e)
                     return {}
             out = {n: m.p_rad for n, m in self._motors.items() if m.fresh and m.p_rad is not None}
             for m in self._motors.values():
                 m.fresh = False
             return out
 
-    def set_torque(self, enabled: bool) -> None:
-        """On: hold the present positions with the joints' gains. Off: zero gains, then disable."""
-        with self._lock:
-            if not self._connected and enabled:
-                self._torque = True
-                return
-            try:
-                if not self._connected:
-                    self._torque = False
-                elif enabled:
-                    if not self._entered:
-                        for mot in self._motors.values():
-                            if mot.state == "ok":
-                                self._enter(mot, self.retries)
-                        self._entered = True
-                    self._torque = True
-                    self._round({n: m.p_rad for n, m in self._motors.items()})
-                else:
-                    self._torque = False
-                    if self._entered:  # zero gains first: passive before disabled
-                        self._round({n: m.target_rad for n, m in self._motors.items()})
-            except IO_ERRORS as e:
-                self._lost(f"interface error ({type(e).__name__}: {e})")
-            if not enabled:
-                self.torque_off_unconfirmed = self._exit_everywhere()
-                self._entered = False
-
-    def _exit_everywhere(self) -> tuple[str, ...]:
-        """The exit-MIT-mode frame (``FF..FD``) to every motor, whatever its state, in up to
-        ``TORQUE_OFF_ROUNDS`` rounds; a motor's reply is its confirmation. Returns who never
-        confirmed (every motor when the interface is gone)."""
-        left = list(self._motors.values())
-        if not self._reopen_for_torque_off():
-            return tuple(m.name for m in left)
-        try:
-            for _ in range(TORQUE_OFF_ROUNDS):
-                for mot in left:
-                    self._send(mot, MIT_EXIT)
-                    self.torque_off_sent = True
-                got = self._collect({m.name for m in left}, self.reply_timeout_s)
-                left = [m for m in left if m.name not in got]
-                if not left:
-                    break
-        except IO_ERRORS as e:
-            self._lost(f"interface error ({type(e).__name__}: {e})")
-        return tuple(m.name for m in left)
-
-    def poll(self, now_s: float) -> list[str]:
-        """Re-enter silent motors, clear and re-enter faulted ones, detect a dead bus, reconnect."""
-        with self._lock:
-            if not self._connected:
-                return self._try_reconnect(now_s)
-            back = []
-            try:
-                if all(m.state == "silent" for m in self._motors.values()):
-                    newest = max(m.last_reply_s for m in self._motors.values())
-                    if now_s - newest > self.vanish_s:
-                        self._lost(f"no motor has answered for {now_s - newest:.2f} s")
-                        return []
-                for mot in self._motors.values():
-                    if mot.state == "ok" or now_s < mot.next_probe_s:
-                        continue
-                    mot.next_probe_s = now_s + self.probe_interval_s
-                    was = mot.state
-                    if self._enter(mot, 1) and mot.fault_code is None:
-                        mot.state, mot.misses = "ok", 0
-                        back.append(mot.name)
-                        self.log.recovered(
-                            "recovered", mot.name, f"joint {mot.name!r} id {mot.id} back (was {was})"
-                        )
-            except IO_ERRORS as e:
-                self._lost(f"interface error ({type(e).__name__}: {e})")
-                return []
-            return back
-
-    def _try_reconnect(self, now_s: float) -> list[str]:
-        if not self._reconnect.due(now_s, f"CAN {self.interface}:{self.channel}: no answer"):
-            return []
-        self.log.info(
-            "reconnect_attempt",
-            None,
-            f"CAN {self.interface}:{self.channel}: reconnecting (attempt {self._reconnect.attempts}, "
-            f"gone {self._reconnect.gone_s(now_s):.1f} s of {self._reconnect.timeout_s:.1f} s allowed)",
-        )
-        try:
-            self._connect()
-        except BusDisconnected:
-            return []
-        back = []
-        try:
+    def _torque_on(self) -> None:
+        """Hold the present positions with the joints' gains (entering MIT mode where needed)."""
+        if not self._entered:
             for mot in self._motors.values():
-                if self._enter(mot, 1) and mot.fault_code is None:
-                    mot.state, mot.misses = "ok", 0
-                    back.append(mot.name)
-                else:
-                    mot.state = "silent" if mot.fault_code is None else "error"
-                    mot.next_probe_s = now_s + self.probe_interval_s
-        except IO_ERRORS:
-            back = []
-        if not back:
-            self._drop()
-            return []
+                if mot.state == ServoState.OK:
+                    self._enter(mot, self.retries)
+            self._entered = True
+        self._round({n: m.p_rad for n, m in self._motors.items()})
+
+    def _torque_off_prepare(self) -> None:
+        if self._entered:  # zero gains first: passive before disabled
+            self._round({n: m.target_rad for n, m in self._motors.items()})
+
+    def _torque_off(self, motors: list[_Motor]) -> list[_Motor]:
+        """The exit-MIT-mode frame (``FF..FD``) to every motor, whatever its state, in up to
+        ``TORQUE_OFF_ROUNDS`` rounds within the time limit; a motor's reply is its confirmation."""
+        self._entered = False
+        left = motors
+        for _ in range(TORQUE_OFF_ROUNDS):
+            for mot in left:
+                self._send(mot, MIT_EXIT)
+                self.torque_off_sent = True
+            wait_s = min(self.reply_timeout_s, max(0.0, self._time_left_s()))
+            got = self._collect({m.name for m in left}, wait_s)
+            left = [m for m in left if m.name not in got]
+            if not left or self._time_left_s() <= 0:
+                break
+        return left
+
+    def _maintain(self, now_s: float) -> list[str]:
+        """A dead bus (every motor silent for ``vanish_s``) is a lost link; else re-enter silent
+        motors and clear and re-enter faulted ones whose probe is due."""
+        if all(m.state == ServoState.SILENT for m in self._motors.values()):
+            newest = max(m.last_reply_s for m in self._motors.values())
+            if now_s - newest > self.vanish_s:
+                self._lost(f"no motor has answered for {now_s - newest:.2f} s")
+                return []
+        return super()._maintain(now_s)
+
+    def _probe(self, mot: _Motor, now_s: float) -> bool:
+        mot.next_probe_s = now_s + self.probe_interval_s
+        was = mot.state
+        if not (self._enter(mot, 1) and mot.fault_code is None):
+            return False
+        mot.state, mot.misses = ServoState.OK, 0
+        self.log.recovered("recovered", mot.name, f"joint {mot.name!r} id {mot.id} back (was {was})")
+        return True
+
+    def _restore(self, mot: _Motor, now_s: float) -> bool:
+        if self._enter(mot, 1) and mot.fault_code is None:
+            mot.state, mot.misses = ServoState.OK, 0
+            return True
+        mot.state = ServoState.SILENT if mot.fault_code is None else ServoState.ERROR
+        mot.next_probe_s = now_s + self.probe_interval_s
+        return False
+
+    def _after_reconnect(self) -> None:
         self._entered = True
-        self._reconnect.back()
-        self.log.recovered("reconnect", None, f"CAN {self.interface}:{self.channel}: {len(back)} motors back")
-        return back
 
-    def link_state(self, now_s: float) -> str | None:
-        if self._connected or self._closed:
-            return None
-        r = self._reconnect
-        return f"CAN lost {r.gone_s(now_s):.1f}s, reconnecting (try {r.attempts})"
-
-    def health(self) -> dict[str, str]:
-        with self._lock:
-            if not self._connected:
-                return {n: "closed" if self._closed else "disconnected" for n in self._motors}
-            out = {}
-            for n, m in self._motors.items():
-                if m.state == "error" and m.fault_code is not None:
-                    out[n] = "error:" + DAMIAO_STATES.get(m.fault_code, f"{m.fault_code:#x}")
-                else:
-                    out[n] = m.state
-            return out
+    def _error_text(self, mot: _Motor) -> str:
+        if mot.fault_code is None:
+            return ""
+        return DAMIAO_STATES.get(mot.fault_code, f"{mot.fault_code:#x}")
 
     def set_zero(self, joint: str) -> float | None:
         """Calibration only: make the motor's present position its zero (``FF..FE``).
@@ -495,10 +398,10 @@ class CanMitBus(Bus):
         Returns the position the motor reports afterwards (about 0), None if it did not answer.
         """
         with self._lock:
-            if self._torque:
+            if self._torque_wanted:
                 raise BusError(f"joint {joint!r}: set_zero needs torque off")
             if not self._connected:
-                raise BusDisconnected(f"CAN {self.interface}:{self.channel}: not connected")
+                raise BusDisconnected(f"{self.link_name}: not connected")
             mot = self._motors[joint]
             self._send(mot, MIT_ZERO)
             if not self._collect({mot.name}, self.reply_timeout_s * 2):
@@ -508,3 +411,88 @@ class CanMitBus(Bus):
     def raw_bus(self) -> can.BusABC | None:
         """The python-can bus in use (diagnostics and tests)."""
         return self._can
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """One MIT motor found by ``scan``: its id, the CAN id it answered on, the reply format
+    ("ak": 6 bytes, "damiao": 8 bytes with a state nibble), its position (with ``model`` given:
+    the model's ranges decode it) and its state (Damiao: the state's name; AK: none)."""
+
+    servo_id: int
+    reply_id: int
+    reply: str
+    position_rad: float | None
+    state: str | None
+
+
+SCAN_IDS = range(1, 33)
+
+
+def _scan_match(mid: int, data: bytes) -> str | None:
+    """The reply format of ``data`` if it is motor ``mid``'s reply, else None."""
+    if len(data) == MIT_REPLY_FORMATS["ak"] and data[0] == mid & 0xFF:
+        return "ak"
+    if len(data) == MIT_REPLY_FORMATS["damiao"] and data[0] & 0xF == mid & 0xF:
+        return "damiao"
+    return None
+
+
+def scan(
+    interface: str,
+    channel: str,
+    *,
+    ids: Sequence[int] = SCAN_IDS,
+    bitrate: int = 1_000_000,
+    reply_timeout_ms: float = 20.0,
+    model: str | None = None,
+) -> list[ScanResult]:
+    """Ask each id on a CAN bus with the exit-MIT-mode frame (``FF..FD``: disable) and list the
+    motors that answer.
+
+    MIT-mode firmware answers the special frames with its state; of them, exit is the one that
+    cannot move anything (a motor already disabled stays so; one that something else drives goes
+    limp: scan a robot that is at rest). A reply belongs to the id asked when its first byte
+    carries that id (AK: the id; Damiao: its low nibble, with the state above it). Costs one
+    ``reply_timeout_ms`` per id that does not answer.
+    """
+    if model is not None and model not in MIT_MODELS:
+        raise InputError(f"--model {model!r}: unknown MIT model; known: {', '.join(MIT_MODELS)}")
+    decode = MIT_MODELS.get(model) if model else None
+    try:
+        bus = can.Bus(interface=interface, channel=channel, bitrate=bitrate)
+    except (can.CanError, OSError, ValueError, ImportError) as e:
+        raise BusDisconnected(f"CAN {interface}:{channel}: cannot open ({e})") from None
+    out = []
+    try:
+        for mid in ids:
+            while bus.recv(timeout=0.0) is not None:
+                pass  # a late reply to the previous id
+            bus.send(can.Message(arbitration_id=mid, data=MIT_EXIT, is_extended_id=False), timeout=0.05)
+            deadline = time.monotonic() + reply_timeout_ms / 1000.0
+            while (left := deadline - time.monotonic()) > 0:
+                msg = bus.recv(timeout=left)
+                if msg is None:
+                    break
+                data = bytes(msg.data)
+                fmt = _scan_match(mid, data)
+                if fmt is None:
+                    continue
+                pos = None
+                if decode is not None and decode.reply == fmt:
+                    pos = unpack_mit_reply(decode, data).p_rad
+                state = None
+                if fmt == "damiao":
+                    code = data[0] >> 4
+                    state = DAMIAO_STATES.get(code, f"{code:#x}")
+                out.append(ScanResult(mid, msg.arbitration_id, fmt, pos, state))
+                break
+        return out
+    finally:
+        bus.shutdown()
+
+
+def scan_spec(spec, options) -> tuple[list[ScanResult], str]:
+    """``speechact bus scan --bus can:INTERFACE:CHANNEL`` (the bus-kind registry's entry)."""
+    found = scan(spec.interface, spec.channel, ids=options.ids or SCAN_IDS, model=options.model)
+    return found, f"can:{spec.interface}:{spec.channel}"

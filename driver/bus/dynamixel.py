@@ -50,8 +50,9 @@ from speechact.driver.bus.base import (
     CorruptReply,
     ServoError,
 )
-from speechact.driver.bus.serial_bus import SerialServo, SerialServoBus
+from speechact.driver.bus.serial_bus import SdkResult, SerialServo, SerialServoBus
 from speechact.driver.bus.serial_port import IO_ERRORS, LatencyTimer, close_port, open_port
+from speechact.driver.bus.servo_bus import ServoState
 from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
 from speechact.retarget_robot.description import BusConfig, JointConfig
 from speechact.retarget_robot.dynamixel_table import (
@@ -78,9 +79,9 @@ class LatencyPort(LatencyTimer, PortHandler):
     (``serial_port.LatencyTimer``): a missing servo costs milliseconds, not ~35 ms."""
 
 
-@dataclass
+@dataclass(kw_only=True)
 class _Servo(SerialServo):
-    reboot_at_s: float = 0.0  # states: those of SerialServo, and "rebooting"
+    reboot_at_s: float = 0.0  # when the last reboot was sent (state REBOOTING)
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,7 @@ class DynamixelBus(SerialServoBus):
     options are ``SerialServoBus``'s (latency timer, retries, probe and reconnect timing)."""
 
     kind = "dynamixel"
+    models = DYNAMIXEL_MODELS
     port_cls = LatencyPort
     servo_cls = _Servo
     comm_rx_corrupt = COMM_RX_CORRUPT
@@ -125,52 +127,18 @@ class DynamixelBus(SerialServoBus):
         if error & STATUS_ALERT:
             self._note_alert(s)
 
-    def open(self) -> None:
-        """Connect, ping and configure every servo; raises if any servo is missing or faulty."""
-        with self._lock:
-            self._closed = False
-            self._connect()
-            self._start_timeouts()
-            self._reconnect.back()
-            try:
-                missing = []
-                for s in self._servos.values():
-                    number = self._ping(s, self.retries)
-                    if number is None:
-                        missing.append(f"{s.name} (id {s.id})")
-                    elif number != s.model.model_number:
-                        found = next(
-                            (m.name for m in DYNAMIXEL_MODELS.values() if m.model_number == number), "unknown"
-                        )
-                        raise BusError(
-                            f"{self.port_name}: joint {s.name!r} id {s.id} is model number {number} "
-                            f"({found}), the description says {s.model.name} ({s.model.model_number})",
-                            joint=s.name,
-                            servo_id=s.id,
-                        )
-                if missing:
-                    raise BusTimeout(
-                        f"{self.port_name} @ {self.baud}: no answer from {', '.join(missing)}; check power, "
-                        f"wiring, ids and baud (try `speechact bus scan --bus dynamixel:{self.port_name}`)"
-                    )
-                for s in self._servos.values():
-                    self._configure(s, eeprom=True)
-                    s.state = "error" if s.hw_bits else "ok"
-                    if s.hw_bits:
-                        raise ServoError(
-                            f"joint {s.name!r} id {s.id}: hardware error {hardware_error_names(s.hw_bits)} "
-                            "persists after a reboot",
-                            bits=s.hw_bits,
-                            names=hardware_error_names(s.hw_bits),
-                            joint=s.name,
-                            servo_id=s.id,
-                        )
-            except BaseException:
-                self._drop_port()
-                raise
+    def _startup_fault(self, s: _Servo) -> ServoError:
+        names = hardware_error_names(s.hw_bits)
+        return ServoError(
+            f"joint {s.name!r} id {s.id}: hardware error {names} persists after a reboot",
+            bits=s.hw_bits,
+            names=names,
+            joint=s.name,
+            servo_id=s.id,
+        )
 
     # ----------------------------------------------------------------- low level
-    def _check_status(self, s: _Servo, error: int, what: str) -> None:
+    def _status_error(self, s: _Servo, error: int, what: str) -> None:
         if error & STATUS_ALERT:
             self._note_alert(s)
         code = error & 0x7F
@@ -181,46 +149,26 @@ class DynamixelBus(SerialServoBus):
                 servo_id=s.id,
             )
 
-    def _txrx(self, s: _Servo, what: str, fn, *args, tries: int | None = None):
-        """Run one SDK transaction with bounded retries; typed errors on failure."""
-        last = None
-        for attempt in range(tries or self.retries):
-            if attempt:
-                self.stats["retries"] += 1
-            out = fn(self._port, s.id, *args)
-            self._note_tx()
-            result = out[-2] if len(out) == 3 else out[0]
-            error = out[-1]
-            if result == COMM_SUCCESS:
-                self._check_status(s, error, what)
-                return out[0] if len(out) == 3 else None
-            last = result
-        if last == COMM_RX_CORRUPT:
-            raise CorruptReply(
-                f"joint {s.name!r} id {s.id}: {what}: corrupt reply", joint=s.name, servo_id=s.id
-            )
-        raise BusTimeout(f"joint {s.name!r} id {s.id}: {what}: no reply", joint=s.name, servo_id=s.id)
-
     def _write1(self, s: _Servo, addr: int, value: int, what: str) -> None:
-        self._txrx(s, what, self._ph.write1ByteTxRx, addr, value & 0xFF)
+        self._txrx(s, what, self._ph.write1ByteTxRx, addr, value & 0xFF, reads=False)
 
     def _write4(self, s: _Servo, addr: int, value: int, what: str) -> None:
-        self._txrx(s, what, self._ph.write4ByteTxRx, addr, value & 0xFFFFFFFF)
+        self._txrx(s, what, self._ph.write4ByteTxRx, addr, value & 0xFFFFFFFF, reads=False)
 
     def _read(
         self, s: _Servo, addr: int, size: int, what: str, *, signed: bool = False, tries: int | None = None
     ) -> int:
         fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
-        v = self._txrx(s, what, fn, addr, tries=tries)
+        v = self._txrx(s, what, fn, addr, reads=True, tries=tries)
         if signed and v >= 1 << (8 * size - 1):
             v -= 1 << (8 * size)
         return int(v)
 
     def _note_alert(self, s: _Servo) -> None:
         """A status packet carried the hardware-alert bit: read and report the error bits once."""
-        if s.state in ("error", "rebooting"):
+        if s.state in (ServoState.ERROR, ServoState.REBOOTING):
             return
-        s.state = "error"  # first: the read below carries the alert bit too
+        s.state = ServoState.ERROR  # first: the read below carries the alert bit too
         s.next_probe_s = self._clock() + self.probe_interval_s
         try:
             bits = self._read(s, ADDR["hardware_error_status"], 1, "read hardware error status", tries=1)
@@ -243,7 +191,7 @@ class DynamixelBus(SerialServoBus):
         self._write1(s, ADDR["torque_enable"], 0, "torque off")
         bits = self._read(s, ADDR["hardware_error_status"], 1, "read hardware error status")
         if bits:
-            self._txrx(s, "reboot", self._ph.reboot)
+            self._txrx(s, "reboot", self._ph.reboot, reads=False)
             deadline = self._clock() + 1.0
             while self._ping(s, 1) is None and self._clock() < deadline:
                 time.sleep(0.01)
@@ -296,7 +244,7 @@ class DynamixelBus(SerialServoBus):
             gsw = GroupSyncWrite(self._port, self._ph, ADDR["goal_position"], 4)
             for name, rad in positions.items():
                 s = self._servos[name]
-                if s.state in ("error", "rebooting"):
+                if s.state in (ServoState.ERROR, ServoState.REBOOTING):
                     continue  # torque is off there: a goal now would be a jump when it comes back
                 ticks = min(max(s.model.rad_to_ticks(rad), s.min_tick), s.max_tick)
                 s.last_goal_ticks = ticks
@@ -306,7 +254,7 @@ class DynamixelBus(SerialServoBus):
                 self._note_tx()
                 self.stats["sync_writes"] += 1
             except IO_ERRORS as e:
-                self._lost(e)
+                self._io_lost(e)
 
     # ----------------------------------------------------------------- the Bus Watchdog
     def suspect(self, joints: list[str]) -> None:
@@ -328,7 +276,9 @@ class DynamixelBus(SerialServoBus):
             quiet = self._quiet_s()
             stalled = quiet > WATCHDOG_CHECK_FRACTION * self.cfg.bus_watchdog_ms / 1000.0
             check = [
-                s for s in self._servos.values() if s.state == "ok" and (stalled or s.name in self._suspects)
+                s
+                for s in self._servos.values()
+                if s.state == ServoState.OK and (stalled or s.name in self._suspects)
             ]
             self._suspects.clear()
             if not check:
@@ -336,7 +286,7 @@ class DynamixelBus(SerialServoBus):
             try:
                 tripped = self._tripped_watchdogs(check)
             except IO_ERRORS as e:
-                self._lost(e)
+                self._io_lost(e)
                 return back
             if tripped:
                 names = [s.name for s in tripped]
@@ -376,15 +326,15 @@ class DynamixelBus(SerialServoBus):
     def _torque_off_confirm(self, s: _Servo) -> bool:
         """A status packet without an error number confirms (a servo in a hardware-error
         state has torque off already; it confirms like the others)."""
-        result, error = self._ph.write1ByteTxRx(self._port, s.id, ADDR["torque_enable"], 0)
-        return result == COMM_SUCCESS and not error & 0x7F
+        r = SdkResult.of_write(self._ph.write1ByteTxRx(self._port, s.id, ADDR["torque_enable"], 0))
+        return r.comm == COMM_SUCCESS and not r.error & 0x7F
 
     def _probe(self, s: _Servo, now_s: float) -> bool:
         s.next_probe_s = now_s + self.probe_interval_s
-        if s.state == "error":
+        if s.state == ServoState.ERROR:
             try:
-                self._txrx(s, "reboot", self._ph.reboot, tries=1)
-                s.state = "rebooting"
+                self._txrx(s, "reboot", self._ph.reboot, reads=False, tries=1)
+                s.state = ServoState.REBOOTING
                 s.reboot_at_s = now_s
                 s.next_probe_s = now_s + REBOOT_SETTLE_S
             except BusError:
@@ -395,10 +345,10 @@ class DynamixelBus(SerialServoBus):
         try:
             bits = self._read(s, ADDR["hardware_error_status"], 1, "read hardware error status", tries=1)
             if bits:
-                s.state, s.hw_bits = "error", bits  # still faulted: reboot again at the next probe
+                s.state, s.hw_bits = ServoState.ERROR, bits  # still faulted: reboot again at the next probe
                 return False
             was = s.state
-            if was == "silent" and self._still_tracking(s):
+            if was == ServoState.SILENT and self._still_tracking(s):
                 resync = False  # it heard every goal while we could not hear it: carry on
             else:
                 self._configure(s, eeprom=False)
@@ -407,7 +357,7 @@ class DynamixelBus(SerialServoBus):
                 resync = True
         except BusError:
             return False
-        s.state, s.hw_bits = "ok", 0
+        s.state, s.hw_bits = ServoState.OK, 0
         self.log.recovered("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
         return resync
 
@@ -422,17 +372,8 @@ class DynamixelBus(SerialServoBus):
         goal = self._read(s, ADDR["goal_position"], 4, "read goal position", signed=True, tries=1)
         return abs(goal - s.last_goal_ticks) <= 2
 
-    def health(self) -> dict[str, str]:
-        with self._lock:
-            if not self._connected:
-                return {n: "closed" if self._closed else "disconnected" for n in self._servos}
-            out = {}
-            for s in self._servos.values():
-                if s.state == "error":
-                    out[s.name] = "error:" + ",".join(hardware_error_names(s.hw_bits) or ["alert"])
-                else:
-                    out[s.name] = s.state
-            return out
+    def _error_text(self, s: _Servo) -> str:
+        return ",".join(hardware_error_names(s.hw_bits) or ["alert"])
 
     def register(self, joint: str, name: str) -> int:
         """Read one control-table register of one joint's servo (diagnostics, tests)."""
@@ -473,3 +414,9 @@ def scan(port: str, baud: int = 1_000_000, *, latency_timer_ms: float = 16.0) ->
         return out
     finally:
         close_port(p)
+
+
+def scan_spec(spec, options) -> tuple[list[ScanResult], str]:
+    """``speechact bus scan --bus dynamixel:PORT[@BAUD]`` (the bus-kind registry's entry)."""
+    baud = spec.baud or 1_000_000
+    return scan(spec.port, baud, latency_timer_ms=options.latency_ms), f"{spec.port} at {baud} baud"

@@ -43,12 +43,11 @@ from scservo_sdk import (
 
 from speechact.driver.bus.base import (
     BusError,
-    BusTimeout,
-    CorruptReply,
     ServoError,
 )
-from speechact.driver.bus.serial_bus import SerialServo, SerialServoBus
+from speechact.driver.bus.serial_bus import SdkResult, SerialServo, SerialServoBus
 from speechact.driver.bus.serial_port import IO_ERRORS, LatencyTimer, close_port, open_port
+from speechact.driver.bus.servo_bus import ServoState
 from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
 from speechact.retarget_robot.description import BusConfig, JointConfig
 from speechact.retarget_robot.feetech_table import (
@@ -105,6 +104,7 @@ class FeetechBus(SerialServoBus):
     options are ``SerialServoBus``'s (latency timer, retries, probe and reconnect timing)."""
 
     kind = "feetech"
+    models = FEETECH_MODELS
     port_cls = FeetechPort
     comm_rx_corrupt = COMM_RX_CORRUPT
     sync_read_cls = GroupSyncRead
@@ -123,94 +123,41 @@ class FeetechBus(SerialServoBus):
         PacketHandler(self.series.protocol_end)  # the SDK's byte order is process-wide
         super()._connect()
 
-    def open(self) -> None:
-        """Connect, ping and configure every servo; raises if any servo is missing or faulty."""
-        with self._lock:
-            self._closed = False
-            self._connect()
-            self._start_timeouts()
-            self._reconnect.back()
-            try:
-                self._check_models()
-                for s in self._servos.values():
-                    self._configure(s, eeprom=True)
-                    if s.hw_bits:
-                        names = status_names(s.hw_bits)
-                        raise ServoError(
-                            f"joint {s.name!r} id {s.id}: status {names} ({s.hw_bits:#04x}) at start; "
-                            "clear the cause (power supply, load, temperature) and start again",
-                            bits=s.hw_bits,
-                            names=names,
-                            joint=s.name,
-                            servo_id=s.id,
-                        )
-                    s.state = "ok"
-            except BaseException:
-                self._drop_port()
-                raise
-
-    def _check_models(self) -> None:
-        missing = []
-        for s in self._servos.values():
-            number = self._ping(s, self.retries)
-            if number is None:
-                missing.append(f"{s.name} (id {s.id})")
-            elif number != s.model.model_number:
-                found = next((m.name for m in FEETECH_MODELS.values() if m.model_number == number), "unknown")
-                raise BusError(
-                    f"{self.port_name}: joint {s.name!r} id {s.id} is model number {number} ({found}), "
-                    f"the description says {s.model.name} ({s.model.model_number})",
-                    joint=s.name,
-                    servo_id=s.id,
-                )
-        if missing:
-            raise BusTimeout(
-                f"{self.port_name} @ {self.baud}: no answer from {', '.join(missing)}; check power, wiring, "
-                f"ids and baud (try `speechact bus scan --bus feetech:{self.port_name}@{self.baud}`)"
-            )
+    def _startup_fault(self, s: SerialServo) -> ServoError:
+        names = status_names(s.hw_bits)
+        return ServoError(
+            f"joint {s.name!r} id {s.id}: status {names} ({s.hw_bits:#04x}) at start; "
+            "clear the cause (power supply, load, temperature) and start again",
+            bits=s.hw_bits,
+            names=names,
+            joint=s.name,
+            servo_id=s.id,
+        )
 
     # ----------------------------------------------------------------- low level
-    def _txrx(self, s: SerialServo, what: str, fn, *args, tries: int | None = None):
-        """One SDK transaction with bounded retries; typed errors on failure. A status packet with
-        error bits still carries the answer: the bits are reported (``_note_error``)."""
-        last = None
-        for attempt in range(tries or self.retries):
-            if attempt:
-                self.stats["retries"] += 1
-            try:
-                out = fn(self._port, s.id, *args)
-            except IndexError:  # the SDK indexes a status packet shorter than asked for
-                last = COMM_RX_CORRUPT
-                continue
-            result, error = (out[1], out[2]) if len(out) == 3 else out
-            if result == COMM_SUCCESS:
-                if error:
-                    self._note_error(s, error)
-                return out[0] if len(out) == 3 else None
-            last = result
-        if last == COMM_RX_CORRUPT:
-            raise CorruptReply(
-                f"joint {s.name!r} id {s.id}: {what}: corrupt reply", joint=s.name, servo_id=s.id
-            )
-        raise BusTimeout(f"joint {s.name!r} id {s.id}: {what}: no reply", joint=s.name, servo_id=s.id)
+    def _status_error(self, s: SerialServo, error: int, what: str) -> None:
+        """A status packet with error bits still carries the answer: the bits are reported."""
+        self._note_error(s, error)
 
     def _read(self, s: SerialServo, name: str, *, tries: int | None = None) -> int:
         size = self.series.by_name[name].size
         fn = self._ph.read1ByteTxRx if size == 1 else self._ph.read2ByteTxRx
-        raw = self._txrx(s, f"read {name}", fn, self._addr[name], tries=tries)
+        raw = self._txrx(s, f"read {name}", fn, self._addr[name], reads=True, tries=tries)
         return decode_sign_magnitude(raw, self._sign.get(name))
 
     def _write(self, s: SerialServo, name: str, value: int) -> None:
         size = self.series.by_name[name].size
         raw = encode_sign_magnitude(value, self._sign.get(name))
         fn = self._ph.write1ByteTxRx if size == 1 else self._ph.write2ByteTxRx
-        self._txrx(s, f"write {name}", fn, self._addr[name], raw & (0xFF if size == 1 else 0xFFFF))
+        self._txrx(
+            s, f"write {name}", fn, self._addr[name], raw & (0xFF if size == 1 else 0xFFFF), reads=False
+        )
 
     def _note_error(self, s: SerialServo, error: int) -> None:
         """A status packet carried error bits: read the Status register and report it once."""
-        if s.state == "error":
+        if s.state == ServoState.ERROR:
             return
-        s.state = "error"  # first: the read below carries the same bits
+        s.state = ServoState.ERROR  # first: the read below carries the same bits
         s.next_probe_s = self._clock() + self.probe_interval_s
         try:
             bits = self._read(s, "status", tries=1)
@@ -305,7 +252,7 @@ class FeetechBus(SerialServoBus):
             sign = self._sign.get("goal_position")
             for name, rad in positions.items():
                 s = self._servos[name]
-                if s.state != "ok":
+                if s.state != ServoState.OK:
                     # error: torque is unloaded there. silent: with no watchdog to stop it, a servo
                     # that hears goals we cannot see it take would jump to the current one the
                     # moment it is back. Either way it restarts from its own position (``poll``).
@@ -318,28 +265,28 @@ class FeetechBus(SerialServoBus):
                 gsw.txPacket()
                 self.stats["sync_writes"] += 1
             except IO_ERRORS as e:
-                self._lost(e)
+                self._io_lost(e)
 
     def _torque_off_broadcast(self) -> None:
         self._ph.write1ByteTxOnly(self._port, BROADCAST_ID, self._addr["torque_enable"], 0)
 
     def _torque_off_confirm(self, s: SerialServo) -> bool:
-        result, _error = self._ph.write1ByteTxRx(self._port, s.id, self._addr["torque_enable"], 0)
-        return result == COMM_SUCCESS  # its error bits do not matter here: torque is off
+        r = SdkResult.of_write(self._ph.write1ByteTxRx(self._port, s.id, self._addr["torque_enable"], 0))
+        return r.comm == COMM_SUCCESS  # its error bits do not matter here: torque is off
 
     def _probe(self, s: SerialServo, now_s: float) -> bool:
         s.next_probe_s = now_s + self.probe_interval_s
         was = s.state
-        if was == "silent" and self._ping(s, 1) is None:
+        if was == ServoState.SILENT and self._ping(s, 1) is None:
             return False
         try:
             bits = self._read(s, "status", tries=1)
             if bits:
                 s.hw_bits = bits
-                if was != "error":
+                if was != ServoState.ERROR:
                     self._note_error(s, bits)
                 return False
-            s.state = "ok"  # before the writes below: their replies must not re-flag it
+            s.state = ServoState.OK  # before the writes below: their replies must not re-flag it
             self._configure(s, eeprom=False)
             if self._torque_wanted:
                 self._enable(s)
@@ -350,16 +297,8 @@ class FeetechBus(SerialServoBus):
         self.log.recovered("recovered", s.name, f"joint {s.name!r} id {s.id} answers again (was {was})")
         return True
 
-    def health(self) -> dict[str, str]:
-        with self._lock:
-            if not self._connected:
-                return {n: "closed" if self._closed else "disconnected" for n in self._servos}
-            return {
-                s.name: "error:" + ",".join(status_names(s.hw_bits) or ["status"])
-                if s.state == "error"
-                else s.state
-                for s in self._servos.values()
-            }
+    def _error_text(self, s: SerialServo) -> str:
+        return ",".join(status_names(s.hw_bits) or ["status"])
 
     def register(self, joint: str, name: str) -> int:
         """Read one control-table register of one joint's servo (diagnostics, tests)."""
@@ -413,3 +352,16 @@ def scan(
         return out
     finally:
         close_port(p)
+
+
+def scan_spec(spec, options) -> tuple[list[ScanResult], str]:
+    """``speechact bus scan --bus feetech:PORT[@BAUD]`` (the bus-kind registry's entry)."""
+    baud = spec.baud or 1_000_000
+    found = scan(
+        spec.port,
+        baud,
+        ids=options.ids or range(0, 253),
+        series=options.series or "sts",
+        latency_timer_ms=options.latency_ms,
+    )
+    return found, f"{spec.port} at {baud} baud"

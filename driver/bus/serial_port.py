@@ -63,18 +63,26 @@ def close_port(port) -> None:
 
 
 def torque_off_rounds(
-    servos: list, broadcast, confirm, rounds: int = TORQUE_OFF_ROUNDS, before_last=None
+    servos: list, broadcast, confirm, rounds: int = TORQUE_OFF_ROUNDS, before_last=None, time_left_s=None
 ) -> list:
     """Torque-off rounds: ``broadcast()`` (no reply), then ``confirm(servo)`` for each unconfirmed
     servo (True when its reply came back); returns the servos that never confirmed. I/O errors
     propagate to the caller (the port is gone). ``before_last()``, if given, runs before the last
-    round (e.g. a longer status timeout for the servos still unconfirmed)."""
+    round (e.g. a longer status timeout for the servos still unconfirmed). ``time_left_s()``, if
+    given, bounds the whole: once it is <= 0 no further confirmation is asked for (the first
+    broadcast always goes out), so it ends at most one status timeout past the deadline."""
     left = list(servos)
     for k in range(rounds):
+        if k and time_left_s is not None and time_left_s() <= 0:
+            break
         if before_last is not None and k == rounds - 1:
             before_last()
         broadcast()
-        left = [s for s in left if not confirm(s)]
+        still = []
+        for s in left:
+            if (time_left_s is not None and time_left_s() <= 0) or not confirm(s):
+                still.append(s)
+        left = still
         if not left:
             break
     return left
