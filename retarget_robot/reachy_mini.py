@@ -1,4 +1,4 @@
-"""SMPL-X frame -> Reachy Mini command: head pose, body yaw, antennas (NumPy + SciPy, no I/O).
+"""SMPL-X frame -> Reachy Mini command: head pose, body yaw, antennas (NumPy, no I/O).
 
 Reachy Mini (Pollen Robotics) is a head on a Stewart platform (6 motors: a 6-DOF head pose), a
 body that turns about the vertical (body yaw) and two antennas. Its SDK (``reachy-mini``) takes a
@@ -9,17 +9,19 @@ body yaw (rad) and the antennas ``[right, left]`` (rad).
 Command axes (``AXES``): the coordinates the safety filter (``retarget_robot.safety``) limits,
 ramps and eases, one value each:
 
-    head_x_mm, head_y_mm, head_z_mm     head translation offset (mm, world frame)
+    head_x_cm, head_y_cm, head_z_cm     head translation offset (cm, world frame)
     head_roll_rad, head_pitch_rad       head roll and pitch (signs below)
     head_yaw_rad                        head yaw RELATIVE to the body (the SDK limits the
                                         difference: a box in these axes is its limit exactly)
     body_yaw_rad                        body yaw
     right_antenna_rad, left_antenna_rad
 
-The filter's field names say ``rad``; for the three translations the unit is the millimetre
-(so its neutral tolerance of 0.02 means 0.02 mm there). ``command_pose`` turns a command into the
-SDK's arguments (world head yaw = body yaw + relative yaw), ``axes_from_state`` turns the
-daemon's present head pose and joints back into axes (the start-up ramp starts from there).
+The filter's field names say ``rad``; for the three translations the unit is the centimetre
+(its neutral tolerance of 0.02 is then 0.2 mm: ten times the daemon's forward-kinematics error,
+which the shutdown's "at neutral" check reads back; in mm that check never passed).
+``command_pose`` turns a command into the SDK's arguments (world head yaw = body yaw + relative
+yaw), ``axes_from_state`` turns the daemon's present head pose and joints back into axes (the
+start-up ramp starts from there).
 
 Mapping (``ReachyMiniMapper``), per frame, deterministic, no state:
 
@@ -30,7 +32,7 @@ Mapping (``ReachyMiniMapper``), per frame, deterministic, no state:
   human does. Each angle is softly saturated (``soft_limit``: slope 1 at
   neutral, never beyond the mapping range ``MAP_RANGE``, continuous and smooth).
 - Body yaw = the yaw of the spine (Spine1-3 composed, relative to the pelvis), same axes.
-- Head translation = the spine's lean: the tip of a ``LEAN_ARM_MM`` spine turned by the spine's
+- Head translation = the spine's lean: the tip of a ``LEAN_ARM_CM`` spine turned by the spine's
   rotation, minus its rest position (leaning forward moves the head forward and a little down).
 - Antennas: how much the person is speaking. Level s = the frame's ``speech_prob`` (the voice
   activity detector), else its ``mouth_open`` (the face stage), else 0; both antennas turn
@@ -55,7 +57,7 @@ Limits (``LIMITS``) and where they come from:
   z -44 mm; read back from the daemon at sleep: x -15 mm, z -50 mm), so that the start-up ramp
   can begin from a sleeping robot. The mapping itself stays in the narrower ``MAP_RANGE``.
 - velocities and accelerations: our own conservative choice (no SDK figure); the head moves at
-  most 3 rad/s, the body 2 rad/s, the antennas 6 rad/s, the head's offset 100 mm/s.
+  most 3 rad/s, the body 2 rad/s, the antennas 6 rad/s, the head's offset 10 cm/s.
 """
 
 from __future__ import annotations
@@ -64,16 +66,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from speechact.model.body import layout
-from speechact.model.body.rotations import aa_to_matrix
 from speechact.retarget_robot.description import SafetyConfig
 
 
 @dataclass(frozen=True)
 class Axis:
-    """One command axis, with the safety filter's field names (mm for the translations)."""
+    """One command axis, with the safety filter's field names (cm for the translations)."""
 
     name: str
     min_rad: float
@@ -87,15 +87,15 @@ _DEG = math.pi / 180.0
 ANTENNA_NEUTRAL_RAD = 0.1745  # the SDK's INIT_ANTENNAS_JOINT_POSITIONS = [-0.1745, 0.1745]
 
 # Tunables (units in the names).
-LEAN_ARM_MM = 40.0  # the robot's "spine": how far the head moves per unit of the human's lean
+LEAN_ARM_CM = 3.0  # the robot's "spine": how far the head moves per unit of the human's lean
 ANTENNA_SPREAD_RAD = 0.6  # antennas turn out this far at full speech level
 HEAD_GAIN = 1.0  # human head angle -> robot head angle
 BODY_GAIN = 1.0  # human spine yaw -> body yaw
 
 LIMITS: tuple[Axis, ...] = (
-    Axis("head_x_mm", -25.0, 15.0, 100.0, 1000.0),
-    Axis("head_y_mm", -15.0, 15.0, 100.0, 1000.0),
-    Axis("head_z_mm", -55.0, 5.0, 100.0, 1000.0),
+    Axis("head_x_cm", -2.5, 1.5, 10.0, 100.0),
+    Axis("head_y_cm", -1.5, 1.5, 10.0, 100.0),
+    Axis("head_z_cm", -5.5, 0.5, 10.0, 100.0),
     Axis("head_roll_rad", -40 * _DEG, 40 * _DEG, 3.0, 30.0),
     Axis("head_pitch_rad", -40 * _DEG, 40 * _DEG, 3.0, 30.0),
     Axis("head_yaw_rad", -65 * _DEG, 65 * _DEG, 3.0, 30.0),
@@ -108,9 +108,9 @@ X, Y, Z, ROLL, PITCH, YAW, BODY, R_ANT, L_ANT = range(len(AXES))
 
 # What the mapping produces (inside LIMITS, with a margin): (min, max) per axis.
 MAP_RANGE: dict[str, tuple[float, float]] = {
-    "head_x_mm": (-10.0, 10.0),
-    "head_y_mm": (-10.0, 10.0),
-    "head_z_mm": (-10.0, 0.0),
+    "head_x_cm": (-1.0, 1.0),
+    "head_y_cm": (-1.0, 1.0),
+    "head_z_cm": (-1.0, 0.0),
     "head_roll_rad": (-30 * _DEG, 30 * _DEG),
     "head_pitch_rad": (-30 * _DEG, 30 * _DEG),
     "head_yaw_rad": (-55 * _DEG, 55 * _DEG),
@@ -161,9 +161,35 @@ def _to_reachy(r: np.ndarray) -> np.ndarray:
     return SMPLX_TO_REACHY @ r @ SMPLX_TO_REACHY.T
 
 
-def _euler_xyz(r: np.ndarray) -> np.ndarray:
-    """Extrinsic x-y-z angles (roll, pitch, yaw) of a rotation, the SDK's convention."""
-    return Rotation.from_matrix(r).as_euler("xyz")
+def aa_to_matrix(v: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for one axis-angle vector (3,) -> (3, 3) (a few microseconds; SciPy's
+    Rotation object costs tens of microseconds per call, five calls per frame)."""
+    theta = math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
+    if theta < 1e-12:
+        x, y, z = v
+        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])
+    x, y, z = v / theta
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + math.sin(theta) * k + (1.0 - math.cos(theta)) * (k @ k)
+
+
+def euler_xyz(r: np.ndarray) -> np.ndarray:
+    """Extrinsic x-y-z angles (roll, pitch, yaw) of a rotation, the SDK's convention
+    (``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, as scipy's ``from_euler("xyz", ...)``)."""
+    pitch = math.asin(min(max(-float(r[2, 0]), -1.0), 1.0))
+    return np.array([math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])])
+
+
+def matrix_xyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """The rotation of extrinsic x-y-z angles: ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
+    cr, sr, cp, sp, cy, sy = (f(a) for a in (roll, pitch, yaw) for f in (math.cos, math.sin))
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 class ReachyMiniMapper:
@@ -190,15 +216,15 @@ class ReachyMiniMapper:
         spine_ok = np.isfinite(p[list(_SPINE)]).all()
         if head_ok:
             head = _to_reachy(aa_to_matrix(p[_NECK]) @ aa_to_matrix(p[_HEAD]))
-            raw[[ROLL, PITCH, YAW]] = HEAD_GAIN * _euler_xyz(head)
+            raw[[ROLL, PITCH, YAW]] = HEAD_GAIN * euler_xyz(head)
         if spine_ok:
             r = np.eye(3)
             for j in _SPINE:
                 r = r @ aa_to_matrix(p[j])
             spine = _to_reachy(r)
-            raw[BODY] = BODY_GAIN * _euler_xyz(spine)[2]
+            raw[BODY] = BODY_GAIN * euler_xyz(spine)[2]
             tip = spine @ np.array([0.0, 0.0, 1.0])  # the spine's up direction, Reachy axes
-            raw[[X, Y, Z]] = LEAN_ARM_MM * (tip - np.array([0.0, 0.0, 1.0]))
+            raw[[X, Y, Z]] = LEAN_ARM_CM * (tip - np.array([0.0, 0.0, 1.0]))
         level = speech_prob if speech_prob is not None else mouth_open
         level = 0.0 if level is None else float(level)
         if np.isfinite(level):
@@ -221,8 +247,8 @@ def command_pose(q: np.ndarray) -> tuple[np.ndarray, list[float], float]:
     metres; antennas [right, left] rad; body yaw rad). The world head yaw is body + relative yaw."""
     q = np.asarray(q, dtype=np.float64)
     pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_euler("xyz", [q[ROLL], q[PITCH], q[BODY] + q[YAW]]).as_matrix()
-    pose[:3, 3] = q[[X, Y, Z]] / 1000.0
+    pose[:3, :3] = matrix_xyz(q[ROLL], q[PITCH], q[BODY] + q[YAW])
+    pose[:3, 3] = q[[X, Y, Z]] / 100.0
     return pose, [float(q[R_ANT]), float(q[L_ANT])], float(q[BODY])
 
 
@@ -230,8 +256,8 @@ def axes_from_state(head_pose: np.ndarray, body_yaw_rad: float, antennas_rad) ->
     """The daemon's present state (4x4 head pose in the world frame, body yaw, antennas [right,
     left]) -> command axes (the inverse of ``command_pose``; relative yaw wrapped to +-pi)."""
     m = np.asarray(head_pose, dtype=np.float64).reshape(4, 4)
-    roll, pitch, yaw = _euler_xyz(m[:3, :3])
+    roll, pitch, yaw = euler_xyz(m[:3, :3])
     rel = (yaw - body_yaw_rad + math.pi) % (2 * math.pi) - math.pi
-    x, y, z = m[:3, 3] * 1000.0
+    x, y, z = m[:3, 3] * 100.0
     right, left = (float(a) for a in antennas_rad)
     return np.array([x, y, z, roll, pitch, rel, body_yaw_rad, right, left], dtype=np.float64)

@@ -79,7 +79,7 @@ def parse_host(text: str | None) -> tuple[str, int]:
 
 
 class ReachyMiniBus(Bus):
-    """The Reachy Mini daemon as a ``Bus`` over the nine command axes (``AXES``; mm and rad).
+    """The Reachy Mini daemon as a ``Bus`` over the nine command axes (``AXES``; cm and rad).
 
     ``client_factory(host, port, timeout_s)`` makes the SDK client (default: ``reachy_mini.
     ReachyMini`` without media, automatic body yaw off so that the body yaw is ours).
@@ -195,7 +195,7 @@ class ReachyMiniBus(Bus):
         return self.mini is not None and not self._lost
 
     def link_state(self, now_s: float) -> str | None:
-        return None if self.connected else "daemon link lost"
+        return "daemon link lost" if self._lost else None
 
 
 def _sdk_client(host: str, port: int, timeout_s: float):
