@@ -1,8 +1,9 @@
 """WebSocket sink: the motion stream for avatar apps (three.js, Unity, Unreal) and the viewer.
 
 The messages (hello, frames in JSON or binary, the client's format request) are defined in
-``speechact.driver.sinks.avatar_protocol``; this module is the server that speaks them. Connect
-to ``ws://HOST:PORT/`` (or ``/ws``).
+``speechact.driver.sinks.avatar_protocol``; this module is the server that speaks them, with the
+address and origin rules of ``ws_access`` and the plain-HTTP routes of ``ws_http``. Connect to
+``ws://HOST:PORT/`` (or ``/ws``).
 
 - Origin: browsers send the page's origin with the upgrade request, and any page the user has
   open may try to connect. Accepted by default: no ``Origin`` (non-browser clients) and the
@@ -28,11 +29,8 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import ipaddress
 import json
 import logging
-import mimetypes
-import re
 import socket
 import sys
 import threading
@@ -43,11 +41,9 @@ from urllib.parse import parse_qs
 
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
-from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from speechact.driver.sinks.avatar import VIEWER_DIR
 from speechact.driver.sinks.avatar_protocol import (
     BINARY_BYTES,
     BINARY_FIELDS,
@@ -69,21 +65,35 @@ from speechact.driver.sinks.avatar_protocol import (
     parse_client_message,
     short_value,
 )
-from speechact.driver.sinks.viewer_scene import body_routes, robot_models
+from speechact.driver.sinks.viewer_scene import robot_models
+from speechact.driver.sinks.ws_access import (
+    ANY_ORIGIN,
+    DEFAULT_HOST,
+    LOOPBACK_ORIGIN_RE,
+    ORIGIN_RE,
+    is_loopback_host,
+    normalize_origin,
+    origin_filter,
+    parse_endpoint,
+)
+from speechact.driver.sinks.ws_http import HttpRoutes
 from speechact.model.body.skeleton import Skeleton, default_skeleton
 from speechact.model.errors import InputError
 from speechact.model.frame import MotionFrame
 
-# The protocol's names, re-exported: ``from speechact.driver.sinks.ws import encode_json_frame``
-# and the like keep working.
+# The protocol's and the access policy's names, re-exported: ``from speechact.driver.sinks.ws
+# import encode_json_frame, parse_endpoint`` and the like keep working.
 __all__ = [
+    "ANY_ORIGIN",
     "BINARY_BYTES",
     "BINARY_FIELDS",
     "BINARY_FLOATS",
     "BINARY_HEADER",
     "BINARY_MAGIC",
+    "DEFAULT_HOST",
     "FORMATS",
     "JSON_DECIMALS",
+    "LOOPBACK_ORIGIN_RE",
     "MAX_CLIENT_LOG_LINES",
     "MAX_CLIENT_MESSAGE_BYTES",
     "SCHEMA",
@@ -108,80 +118,9 @@ START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
 CLOSE_TIMEOUT_S = 1.0
 FLUSH_TIMEOUT_S = 1.0
-DEFAULT_HOST = "127.0.0.1"
-# Origins accepted without being named: none (non-browser clients send no Origin header) and a
-# page served from this machine's loopback names, any port.
-LOOPBACK_ORIGIN_RE = re.compile(r"https?://(localhost|127\.0\.0\.1|\[::1\])(:[0-9]{1,5})?")
-_ORIGIN_RE = re.compile(r"[a-z][a-z0-9+.-]*://[^/\s?#]+")
-ANY_ORIGIN = "*"
 # Log lines about misbehaving clients (bad messages, refused origins) stop after this many, so
 # that a page reconnecting in a loop cannot flood the operator's terminal; stats keep counting.
 MAX_CLIENT_LOG_LINES = 20
-
-
-def parse_endpoint(
-    spec: str, *, option: str, default_port: int, default_host: str = DEFAULT_HOST
-) -> tuple[str, int]:
-    """``"HOST:PORT"``, ``":PORT"``, ``"PORT"`` or ``"[v6]:PORT"`` -> (host, port).
-
-    The host defaults to ``default_host`` (localhost), the port to ``default_port``.
-    """
-    s = str(spec).strip()
-    host, port_s = default_host, s
-    if s.startswith("["):
-        end = s.find("]")
-        if end < 0 or not s[end + 1 :].startswith(":"):
-            raise InputError(f"{option} {spec!r}: expected [IPv6]:PORT")
-        host, port_s = s[1:end], s[end + 2 :]
-    elif ":" in s:
-        h, _, port_s = s.rpartition(":")
-        host = h or default_host
-    if port_s == "":
-        port_s = str(default_port)
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise InputError(
-            f"{option} {spec!r}: expected HOST:PORT or PORT (e.g. 127.0.0.1:{default_port})"
-        ) from None
-    if not 0 <= port <= 65535:
-        raise InputError(f"{option} {spec!r}: port must be 0..65535, got {port}")
-    return host, port
-
-
-def normalize_origin(value: str, *, option: str = "--ws-allow-origin") -> str:
-    """An origin as browsers send it (``scheme://host[:port]``, lower case), or ``*`` (any).
-
-    ``null`` (sent by pages opened from files and sandboxed frames) is accepted only when named.
-    """
-    s = str(value).strip()
-    if s == ANY_ORIGIN or s == "null":
-        return s
-    s = s.lower().removesuffix("/")
-    if not _ORIGIN_RE.fullmatch(s):
-        raise InputError(
-            f"{option} {value!r}: expected SCHEME://HOST[:PORT] without a path "
-            "(e.g. https://app.example:8443), null, or * for any origin"
-        )
-    return s
-
-
-def origin_filter(allowed_origins: Sequence[str] = ()) -> list | None:
-    """The ``origins`` list for websockets' ``serve``: None (no check) if ``*`` is among them."""
-    extra = [normalize_origin(o) for o in allowed_origins]
-    if ANY_ORIGIN in extra:
-        return None
-    return [None, LOOPBACK_ORIGIN_RE, *extra]
-
-
-def is_loopback_host(host: str) -> bool:
-    """True for a loopback address or the name ``localhost``."""
-    if host.lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
-    except ValueError:
-        return False
 
 
 class _OneLineLog(logging.LoggerAdapter):
@@ -264,22 +203,8 @@ class WebSocketSink:
         self.origins = origin_filter(allowed_origins)
         self.host, self._port_requested = host, int(port)
         self.token = token
-        self.static_dir = None if static_dir is None else Path(static_dir)
-        self._static: dict[str, Path] = {}
-        if self.static_dir is not None:
-            self._static = {
-                "/" + p.relative_to(self.static_dir).as_posix(): p
-                for p in sorted(self.static_dir.rglob("*"))
-                if p.is_file()
-                and not any(part.startswith((".", "__")) for part in p.relative_to(self.static_dir).parts)
-            }
-            if "/index.html" not in self._static:
-                raise ValueError(f"{self.static_dir}: no index.html to serve")
-            self._static["/"] = self._static["/index.html"]
-        if generated is None and self.static_dir is not None and self.static_dir.resolve() == VIEWER_DIR:
-            generated = body_routes()
-        self._generated = dict(generated or {})
-        self._generated_cache: dict[str, asyncio.Future] = {}
+        self._http = HttpRoutes(static_dir, generated, on_error=self._http_error)
+        self.static_dir = self._http.static_dir
         self.robot_sinks = tuple(robot_sinks)
         self.skeleton = skeleton
         self.client_queue_frames = client_queue_frames
@@ -306,13 +231,17 @@ class WebSocketSink:
         self.client_errors = 0
         self._log_lines = 0
         self._origins_logged: set = set()
-        self.http_served = 0
         self.unsent_at_close = 0
         self.frames_not_finite = 0
         self._sent_gone = 0
         self._dropped_gone = 0
 
     # -- Sink protocol -----------------------------------------------------------------------
+
+    @property
+    def http_served(self) -> int:
+        """Plain HTTP responses served (200s)."""
+        return self._http.served
 
     @property
     def url(self) -> str:
@@ -413,7 +342,7 @@ class WebSocketSink:
             "closed_bad_input": self.closed_bad_input,
             "rejected_origin": self.rejected_origin,
             "client_errors": self.client_errors,
-            "http_served": self.http_served,
+            "http_served": self._http.served,
             "unsent_at_close": self.unsent_at_close,
             "frames_not_finite": self.frames_not_finite,
             "status": f"{self.name} {len(clients)} cl drop {dropped}",
@@ -497,11 +426,7 @@ class WebSocketSink:
         params = parse_qs(query)
         upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
         if not upgrade:
-            if path in self._generated:
-                return self._generated_response(connection, path)  # a coroutine; websockets awaits it
-            if self.static_dir is None:
-                return None  # websockets answers 426 Upgrade Required
-            return self._static_response(connection, path)
+            return self._http.respond(connection, path)  # None: websockets answers 426 Upgrade Required
         if path not in ("/", "/ws"):
             self.rejected_other += 1
             return connection.respond(404, f"no WebSocket at {path}; use / or /ws\n")
@@ -530,7 +455,7 @@ class WebSocketSink:
             origin = request.headers.get("Origin")
             if origin not in self._origins_logged and len(self._origins_logged) < MAX_CLIENT_LOG_LINES:
                 self._origins_logged.add(origin)
-                named = origin if origin and _ORIGIN_RE.fullmatch(origin.lower()) else "ORIGIN"
+                named = origin if origin and ORIGIN_RE.fullmatch(origin.lower()) else "ORIGIN"
                 self._log(
                     f"refused a connection from origin {short_value(origin)} (HTTP 403); "
                     f"--ws-allow-origin {named} would accept it"
@@ -551,42 +476,10 @@ class WebSocketSink:
                 flush=True,
             )
 
-    def _ok_response(self, body: bytes, ctype: str) -> Response:
-        """200 with ``body``: never cached (the page and mesh change with the package), one per
-        connection."""
-        self.http_served += 1
-        headers = Headers(
-            [
-                ("Content-Type", ctype),
-                ("Content-Length", str(len(body))),
-                ("Cache-Control", "no-store"),
-                ("Connection", "close"),
-            ]
-        )
-        return Response(200, "OK", headers, body)
-
-    def _static_response(self, connection: ServerConnection, path: str) -> Response:
-        f = self._static.get(path)
-        if f is None:
-            return connection.respond(404, f"not found: {path}\n")
-        body = f.read_bytes()
-        ctype = mimetypes.guess_type(f.name)[0] or "application/octet-stream"
-        if ctype.startswith("text/") or ctype == "application/javascript":
-            ctype += "; charset=utf-8"
-        return self._ok_response(body, ctype)
-
-    async def _generated_response(self, connection: ServerConnection, path: str) -> Response:
-        fut = self._generated_cache.get(path)
-        if fut is None:  # made once, in a worker thread: the loop keeps serving frames meanwhile
-            fut = asyncio.ensure_future(asyncio.to_thread(self._generated[path]))
-            self._generated_cache[path] = fut
-        try:
-            body, ctype = await asyncio.shield(fut)
-        except Exception as e:
-            self.client_errors += 1
-            self._log(f"cannot make {path}: {type(e).__name__}: {str(e)[:200]}")
-            return connection.respond(500, f"cannot make {path}\n")
-        return self._ok_response(body, ctype)
+    def _http_error(self, line: str) -> None:
+        """A generated HTTP route failed: count it with the client errors and log it."""
+        self.client_errors += 1
+        self._log(line)
 
     def _hello(self, fmt: str) -> str:
         return json.dumps({**self._hello_base, "format": fmt}, separators=(",", ":"))
