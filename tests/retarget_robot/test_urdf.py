@@ -229,7 +229,7 @@ def test_yaml_only_robots_do_not_import_the_urdf_parser():
         "    load_robot(example_robot_path(n))\n"
         "assert 'yourdfpy' not in sys.modules and 'trimesh' not in sys.modules\n"
         "load_robot(example_robot_path('urdf_upper_body'))\n"
-        "assert 'yourdfpy' in sys.modules\n"
+        "assert 'yourdfpy' in sys.modules and 'torch' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
