@@ -1,12 +1,12 @@
 """IK retargeting against the direction mapping on a URDF robot: segment direction errors and cost.
 
 For each real take (``tests/data/*_body.npz``, the whole of both BEAT2 takes, 30 fps) every
-frame is retargeted twice on the same robot (default: ``config/robots/urdf_upper_body.yaml``
-with both arms switched to IK by an ``ik:`` section, see ``IK_SECTION``; ``--robot`` takes any
+frame is retargeted twice on the same robot (default: ``config/robots/urdf_upper_body_ik.yaml``,
+the URDF example with both arms switched to IK by its ``ik:`` section; ``--robot`` takes any
 description with an ``ik:`` section):
 
-- ``direction``: the direction mapping (``retarget.arm_angles``, the robot's ``ik:`` section
-  left out), its angles clipped to the joint limits (as the safety filter would);
+- ``direction``: the direction mapping (``retarget.arm_angles``: the same description with its
+  ``ik:`` section left out), its angles clipped to the joint limits (as the safety filter would);
 - ``ik``: the Retargeter's IK arms (``retarget_robot.ik``), within the limits by construction.
 
 Errors: the angle (deg) between the human's upper-arm / forearm directions (the rest-relative
@@ -59,20 +59,17 @@ from speechact.retarget_robot.retarget import Retargeter
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
 TAKES = ("2_scott_0_1_1_body.npz", "2_scott_0_2_2_body.npz")
-# The example URDF's arm links (config/robots/urdf/upper_body.urdf).
-IK_SECTION = {
-    arm: {"shoulder": f"{s}_shoulder_link", "elbow": f"{s}_forearm_link", "wrist": f"{s}_hand_link"}
-    for arm, s in (("left", "l"), ("right", "r"))
-}
+EXAMPLE = "urdf_upper_body_ik"
 
 
 def load_pair(path: Path | None):
     """(robot with its ik: arms, the same robot without them) from a description YAML."""
-    path = Path(path) if path else example_robot_path("urdf_upper_body")
+    path = Path(path) if path else example_robot_path(EXAMPLE)
     raw = load_yaml_file(path, what="robot description")
-    with_ik = {**raw, "ik": raw.get("ik") or IK_SECTION}
+    if not raw.get("ik"):
+        raise SystemExit(f"{path}: no ik: section (nothing to compare); see retarget_robot.ik")
     without = {k: v for k, v in raw.items() if k != "ik"}
-    return robot_from_dict(with_ik, path=path), robot_from_dict(without, path=path)
+    return robot_from_dict(raw, path=path), robot_from_dict(without, path=path)
 
 
 def roll_first_urdf(text: str) -> str:
@@ -95,7 +92,7 @@ def roll_first_urdf(text: str) -> str:
 
 def variant_description(name: str, folder: Path) -> Path:
     """Write the example description with the variant URDF into ``folder``; its YAML path."""
-    src = example_robot_path("urdf_upper_body")
+    src = example_robot_path(EXAMPLE)
     raw = load_yaml_file(src, what="robot description")
     urdf_src = (src.parent / raw["urdf"]).resolve()
     if name != "roll-first":

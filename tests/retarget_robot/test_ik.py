@@ -21,7 +21,7 @@ from speechact.model.body import layout
 from speechact.model.data.motion import load_body_poses
 from speechact.model.errors import InputError
 from speechact.model.strict_yaml import load_yaml_file
-from speechact.retarget_robot.description import example_robot_path, robot_from_dict
+from speechact.retarget_robot.description import example_robot_path, load_robot, robot_from_dict
 from speechact.retarget_robot.ik import SMPL_TO_REP103, ArmIk, IkWeights, parse_ik_section
 from speechact.retarget_robot.kinematics import Chain
 from speechact.retarget_robot.retarget import Retargeter
@@ -36,8 +36,10 @@ IK_SECTION = {
 
 
 def example_raw() -> tuple[dict, Path]:
-    path = example_robot_path("urdf_upper_body")
-    return load_yaml_file(path, what="robot description"), path
+    """The URDF example without its ik: section."""
+    path = example_robot_path("urdf_upper_body_ik")
+    raw = load_yaml_file(path, what="robot description")
+    return {k: v for k, v in raw.items() if k != "ik"}, path
 
 
 def ik_robot(section=None):
@@ -48,7 +50,11 @@ def ik_robot(section=None):
 
 @pytest.fixture(scope="module")
 def robot():
-    return ik_robot()
+    """The shipped example with both arms by IK (config/robots/urdf_upper_body_ik.yaml)."""
+    robot = load_robot(example_robot_path("urdf_upper_body_ik"))
+    assert [s.arm for s in robot.ik] == ["left", "right"]
+    assert robot.ik == ik_robot().ik  # its section is the one these tests vary
+    return robot
 
 
 def arm_chain(robot, side: str) -> Chain:
@@ -245,7 +251,7 @@ def test_weights_are_read_and_checked():
 def test_bad_ik_sections_are_one_line_errors(section, match):
     with pytest.raises(InputError, match=match) as e:
         ik_robot(section)
-    assert "\n" not in str(e.value) and "urdf_upper_body.yaml" in str(e.value)
+    assert "\n" not in str(e.value) and "urdf_upper_body_ik.yaml" in str(e.value)
 
 
 def test_ik_needs_a_urdf_and_plain_servo_angles():
