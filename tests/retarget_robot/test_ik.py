@@ -305,3 +305,54 @@ def test_ik_solves_an_arm_the_direction_mapping_does_not_assume(tmp_path):
     assert (
         np.percentile(angle_deg(ur, uh)[free], 99) < 1.0 and np.percentile(angle_deg(fr, fh)[free], 99) < 1.0
     )
+
+
+def test_other_joints_on_the_chain_move_with_their_own_sources(tmp_path):
+    """A forearm roll between elbow and wrist, driven by its own rotation source, with the wrist
+    point 2 cm off its axis: the IK solves the arm around the roll's value of each frame."""
+    raw, path = example_raw()
+    text = (path.parent / raw["urdf"]).read_text()
+    fixed = (
+        '<joint name="l_wrist_fixed" type="fixed">\n    <parent link="l_forearm_link"/>\n'
+        '    <child link="l_hand_link"/>\n    <origin xyz="0 0 -0.14" rpy="0 0 0"/>\n  </joint>'
+    )
+    assert fixed in text
+    text = text.replace(
+        fixed,
+        '<link name="l_roll_link"/>\n'
+        '  <joint name="l_forearm_roll" type="revolute"><parent link="l_forearm_link"/>'
+        '<child link="l_roll_link"/><origin xyz="0 0 -0.07" rpy="0 0 0"/><axis xyz="0 0 1"/>'
+        '<limit lower="-1.5" upper="1.5" effort="1" velocity="4"/></joint>\n'
+        '  <joint name="l_wrist_fixed" type="fixed"><parent link="l_roll_link"/>'
+        '<child link="l_hand_link"/><origin xyz="0.02 0 -0.07" rpy="0 0 0"/></joint>',
+    )
+    (tmp_path / "roll.urdf").write_text(text)
+    roll = {
+        "name": "l_forearm_roll",
+        "id": 15,
+        "source": {"rotation": ["L_Elbow"], "order": "YXZ", "axis": "Y"},
+    }
+    raw = {**raw, "urdf": "roll.urdf", "joints": [*raw["joints"], roll], "ik": IK_SECTION}
+    robot = robot_from_dict(raw, path=tmp_path / "r.yaml")
+    assert robot.ik[0].joints == ("l_shoulder_pitch", "l_shoulder_roll", "l_shoulder_yaw", "l_elbow")
+    chain = arm_chain(robot, "l")
+    assert chain.joint_names[-1] == "l_forearm_roll"
+    poses = take_clip("2_scott_0_1_1_body.npz", 150)
+    rt = Retargeter(robot)
+    q = np.array([rt(p) for p in poses])
+    names = list(robot.joint_names)
+    idx = [names.index(n) for n in chain.joint_names]
+    roll_q = q[:, names.index("l_forearm_roll")]
+    assert np.ptp(roll_q) > 0.2  # the roll does move in this clip
+    uh, fh = human_segments(rt, poses, "left")
+    lo = np.array([robot.joint(n).min_rad for n in chain.joint_names])
+    hi = np.array([robot.joint(n).max_rad for n in chain.joint_names])
+    free = ~((q[:, idx] <= lo + 1e-9) | (q[:, idx] >= hi - 1e-9)).any(axis=1)
+    assert free.mean() > 0.9
+    _, fr = segments(chain, q[:, idx])
+    assert np.percentile(angle_deg(fr, fh)[free], 99) < 0.5
+    # with the roll held at 0 instead, the same arm angles miss: the solve did use its value
+    q0 = q[:, idx].copy()
+    q0[:, -1] = 0.0
+    _, fr0 = segments(chain, q0)
+    assert angle_deg(fr0, fh)[free].max() > 2.0
