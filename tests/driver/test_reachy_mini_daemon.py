@@ -1,0 +1,303 @@
+"""Reachy Mini end to end: ``speechact stream --robot reachy-mini`` against the real daemon.
+
+The daemon is the SDK's own (``reachy-mini-daemon --mockup-sim``: the real daemon and its
+kinematics, motors simulated without MuJoCo); the client is the real SDK. Both run in a Python
+that has the ``reachy-mini`` package (it cannot share the main environment: it pins
+onnxruntime==1.27 and websockets<16 and needs PyGObject; see the README): set
+``SPEECHACT_REACHY_PYTHON`` to it (scripts/test.sh makes one), or run the tests with a Python
+that has it. The stream runs this working tree's code in that Python (its ``speechact`` packages
+are loaded from the tree, see ``BOOT``).
+
+What the daemon received is read from outside, over its HTTP API while the stream runs
+(``/api/state/full``: the present pose, which the mockup backend sets to each target it gets;
+``/api/motors/status``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from speechact.retarget_robot import reachy_mini as rm
+
+ROOT = Path(__file__).resolve().parents[2]
+TAKE = ROOT / "tests" / "data" / "2_scott_0_1_1_f300-600.npz"
+LO = np.array([a.min_rad for a in rm.LIMITS])
+HI = np.array([a.max_rad for a in rm.LIMITS])
+VMAX = np.array([a.max_velocity_rad_s for a in rm.LIMITS])
+NEUTRAL = rm.neutral()
+DAEMON_START_S = 60.0  # a loaded 2-core host: imports (gi, GStreamer, onnxruntime) take seconds
+
+# Loads this tree's speechact packages (setup.py's folder map) in the other Python, then runs the CLI.
+BOOT = """
+import importlib.util, sys
+root = sys.argv[1]
+sys.path.insert(0, root)
+from setup import FOLDERS
+sys.path.pop(0)
+for name, folder in FOLDERS.items():
+    spec = importlib.util.spec_from_file_location(
+        name, f"{root}/{folder}/__init__.py", submodule_search_locations=[f"{root}/{folder}"])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    if "." in name:
+        parent, _, child = name.rpartition(".")
+        setattr(sys.modules[parent], child, mod)
+from speechact.driver.cli import main
+sys.argv = ["speechact", *sys.argv[2:]]
+sys.exit(main())
+"""
+
+
+def _reachy_python() -> str | None:
+    env = os.environ.get("SPEECHACT_REACHY_PYTHON")
+    if env:
+        return env
+    import importlib.util
+
+    return sys.executable if importlib.util.find_spec("reachy_mini") is not None else None
+
+
+PY = _reachy_python()
+pytestmark = pytest.mark.skipif(
+    PY is None, reason="no Python with reachy-mini: set SPEECHACT_REACHY_PYTHON (see scripts/test.sh)"
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get(port: int, path: str, timeout: float = 2.0) -> dict:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=timeout) as r:
+        return json.loads(r.read())
+
+
+# The present state. (The API's target fields are not in its responses; the mockup backend applies
+# every target at once, 50 times a second, so the present pose is the target the SDK sent, through
+# the daemon's IK and FK.)
+PRESENT = "/api/state/full?use_pose_matrix=true"
+
+
+class Daemon:
+    """``reachy-mini-daemon --mockup-sim`` on a free port, in its own HOME."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.port = _free_port()
+        self.log = tmp / "daemon.log"
+        env = dict(os.environ, HOME=str(tmp))
+        cmd = [
+            PY,
+            "-m",
+            "reachy_mini.daemon.app.main",
+            "--mockup-sim",
+            "--headless",
+            "--no-media",
+            "--no-wake-up-on-start",  # it starts asleep: the ramp starts from the sleep pose
+            "--no-goto-sleep-on-stop",
+            "--dataset-update-interval",
+            "0",  # no downloads
+            "--fastapi-port",
+            str(self.port),
+            "--log-level",
+            "WARNING",
+        ]
+        self.proc = subprocess.Popen(cmd, stdout=open(self.log, "w"), stderr=subprocess.STDOUT, env=env)
+        deadline = time.monotonic() + DAEMON_START_S
+        while True:
+            try:
+                _get(self.port, "/api/motors/status")
+                _get(self.port, PRESENT)
+                return
+            except Exception:
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    self.stop()
+                    pytest.fail(f"daemon did not start: {self.log.read_text()[-2000:]}")
+                time.sleep(0.2)
+
+    def motors(self) -> str:
+        return _get(self.port, "/api/motors/status")["mode"]
+
+    def present(self) -> np.ndarray:
+        s = _get(self.port, PRESENT)
+        pose = np.reshape(s["head_pose"]["m"], (4, 4))
+        return rm.axes_from_state(pose, s["body_yaw"], s["antennas_position"])
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+class Observer(threading.Thread):
+    """Polls the daemon's present state (= what the SDK sent, see ``PRESENT``) while a stream runs."""
+
+    def __init__(self, port: int, period_s: float = 0.02) -> None:
+        super().__init__(daemon=True)
+        self.port, self.period_s = port, period_s
+        self.samples: list[tuple[float, np.ndarray]] = []
+        self.stop_evt = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop_evt.is_set():
+            t = time.monotonic()
+            try:
+                s = _get(self.port, PRESENT, timeout=1.0)
+            except Exception:
+                s = None
+            if s:
+                pose = np.reshape(s["head_pose"]["m"], (4, 4))
+                self.samples.append((t, rm.axes_from_state(pose, s["body_yaw"], s["antennas_position"])))
+            time.sleep(self.period_s)
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray]:
+        self.stop_evt.set()
+        self.join(5)
+        t = np.array([s[0] for s in self.samples])
+        q = np.array([s[1] for s in self.samples])
+        return t, q
+
+
+def _stream(port: int, tmp: Path, *extra: str) -> list[str]:
+    return [
+        PY,
+        "-c",
+        BOOT,
+        str(ROOT),
+        "stream",
+        "--motion",
+        str(TAKE),
+        "--robot",
+        "reachy-mini",
+        "--reachy-host",
+        f"127.0.0.1:{port}",
+        "--quiet",
+        "--stats-json",
+        str(tmp / "stats.json"),
+        *extra,
+    ]
+
+
+def _check_targets(t: np.ndarray, q: np.ndarray) -> None:
+    """Every target the daemon got is inside the limits, and none moved faster than the limits
+    allow over the time between two polls (plus two control periods: a poll reads a target that
+    may be up to one period old, at each end)."""
+    assert len(q) > 20, "the observer saw no targets"
+    assert ((q >= LO - 1e-6) & (q <= HI + 1e-6)).all(), (q.min(0), q.max(0))
+    dt = np.diff(t)[:, None] + 2.0 / 50.0
+    step = np.abs(np.diff(q, axis=0))
+    assert (step <= VMAX * dt * 1.05 + 1e-6).all(), (step / dt).max(0)
+
+
+def _at_neutral(d: Daemon) -> None:
+    p = d.present()
+    err = np.abs(p - NEUTRAL)
+    # 0.05 cm and 0.02 rad: the daemon's numerical FK of the commanded neutral
+    tol = np.array([0.05, 0.05, 0.05, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02])
+    assert (err <= tol).all(), dict(zip(rm.AXES, p.round(4)))
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = Daemon(tmp_path_factory.mktemp("reachy"))
+    yield d
+    d.stop()
+
+
+def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(daemon, tmp_path):
+    start = daemon.present()
+    assert start[rm.PITCH] > 0.3  # asleep: head bowed, antennas folded
+    obs = Observer(daemon.port)
+    obs.start()
+    r = subprocess.run(
+        _stream(daemon.port, tmp_path, "--duration", "4"), capture_output=True, text=True, timeout=90
+    )
+    t, q = obs.finish()
+    assert r.returncode == 0, r.stderr[-3000:]
+    _check_targets(t, q)
+    # the real take moved the head (not only the ramp): pitch and yaw varied while tracking
+    assert np.ptp(q[:, rm.PITCH]) > 0.3 and np.ptp(q[:, rm.YAW]) > 0.05
+    # the first targets continue from the sleeping pose (start-up ramp), no jump
+    assert np.abs(q[0] - start).max() < 0.2
+    _at_neutral(daemon)
+    assert daemon.motors() == "disabled"
+    stats = json.loads((tmp_path / "stats.json").read_text())
+    s = stats["sinks"]["robot"]
+    assert stats["limit_violations"] == 0 and stats["torque_off"] is True
+    assert s["velocity_violations"] == 0 and s["acceleration_violations"] == 0
+    assert stats["bus_writes"] > 100 and stats["bus_hz"] > 30
+    b = s["buses"]["reachy-mini"]
+    assert b["phase"] == "done" and not b["shutdown_timed_out"]
+    assert stats["close_errors"] == []
+
+
+def test_ctrl_c_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path):
+    p = subprocess.Popen(
+        _stream(daemon.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    obs = Observer(daemon.port)
+    obs.start()
+    try:
+        # wait until the stream drives the head (motors on, targets moving), then interrupt
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and p.poll() is None:
+            if len(obs.samples) > 40 and daemon.motors() == "enabled":
+                break
+            time.sleep(0.1)
+        assert p.poll() is None, p.communicate()[1][-3000:]
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    t, q = obs.finish()
+    assert p.returncode == 128 + signal.SIGINT, err[-3000:]
+    _check_targets(t, q)
+    _at_neutral(daemon)
+    assert daemon.motors() == "disabled"
+
+
+def test_daemon_gone_mid_stream_stops_the_stream_with_a_message(tmp_path):
+    d = Daemon(tmp_path)
+    try:
+        p = subprocess.Popen(
+            _stream(d.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and p.poll() is None:
+            try:
+                if d.motors() == "enabled" and np.abs(d.present() - NEUTRAL).max() < 3.0:
+                    break
+            except Exception:
+                pass
+            time.sleep(0.2)
+        time.sleep(1.0)
+        d.proc.kill()  # the daemon dies: nothing can be eased any more
+        d.proc.wait(10)
+        _, err = p.communicate(timeout=60)  # never hangs
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        d.stop()
+    assert p.returncode == 1, err[-3000:]
+    assert "reachy-mini" in err and ("lost" in err.lower() or "connect" in err.lower()), err[-3000:]
