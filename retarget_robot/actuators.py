@@ -256,6 +256,7 @@ DAMIAO_STATES: dict[int, str] = {
 MIT_ENTER = bytes([0xFF] * 7 + [0xFC])
 MIT_EXIT = bytes([0xFF] * 7 + [0xFD])
 MIT_ZERO = bytes([0xFF] * 7 + [0xFE])
+MIT_CLEAR = bytes([0xFF] * 7 + [0xFB])  # Damiao: clear a latched error
 
 
 def float_to_uint(x: float, x_min: float, x_max: float, bits: int) -> int:

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 import can
 
 from speechact.retarget_robot.actuators import (
+    MIT_CLEAR,
     MIT_ENTER,
     MIT_EXIT,
     MIT_MODELS,
@@ -59,7 +60,6 @@ from speechact.retarget_robot.actuators import (
 )
 from speechact.sim.faults import FaultSchedule
 
-MIT_CLEAR = bytes([0xFF] * 7 + [0xFB])
 STATE_DISABLED, STATE_ENABLED, STATE_COMM_LOST = 0x0, 0x1, 0xD
 FAULT_STATES = {"overheat": 0xB, "overload": 0xE}
 MOTOR_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject")
@@ -277,6 +277,10 @@ class MitMotorBank:
 
     def elapsed_s(self) -> float:
         return self._clock() - self._t0
+
+    def packets_heard(self) -> int:
+        """Commands the motors have taken (for ``mock-bus``'s status line)."""
+        return sum(m.commands for m in self.motors.values())
 
     def _count(self, key: str) -> None:
         self.counts[key] = self.counts.get(key, 0) + 1

@@ -257,6 +257,10 @@ class PtyChain:
     def elapsed_s(self) -> float:
         return self._clock() - self._t0
 
+    def packets_heard(self) -> int:
+        """Instruction packets the chain has heard (for ``mock-bus``'s status line)."""
+        return sum(v for k, v in self.counts.items() if k.startswith("inst_"))
+
 
 def chain_for_bus(cls, kind: str, robot, bus_name: str | None = None, **kw):
     """A ``cls`` chain with the servos (ids, models) of a robot description's bus of ``kind``."""

@@ -41,6 +41,7 @@ from speechact.driver.bus.servo_bus import ServoBus, ServoRecord, ServoState
 from speechact.model.errors import InputError
 from speechact.retarget_robot.actuators import (
     DAMIAO_STATES,
+    MIT_CLEAR,
     MIT_ENTER,
     MIT_EXIT,
     MIT_MODELS,
@@ -51,7 +52,6 @@ from speechact.retarget_robot.actuators import (
 )
 from speechact.retarget_robot.description import BusConfig, JointConfig
 
-MIT_CLEAR = bytes([0xFF] * 7 + [0xFB])
 TORQUE_OFF_ROUNDS = 3  # exit-MIT-mode rounds at shutdown
 IO_ERRORS = (can.CanError, OSError, ValueError)
 

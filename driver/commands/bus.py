@@ -1,8 +1,10 @@
-"""`speechact bus`: talk to a real bus: ``scan`` lists the servos on a Dynamixel or Feetech port."""
+"""`speechact bus`: talk to a real bus: ``scan`` lists the servos on a Dynamixel or Feetech port
+or the MIT motors on a CAN bus (each kind's scan is its entry in ``driver.bus.registry``)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 
@@ -11,15 +13,21 @@ from speechact.model.errors import InputError
 DESCRIPTION = """\
 Talk to a real bus.
 
-  scan   list the servos on a serial port and each one's id, model, firmware, present position
-         and hardware error / status bits. Nothing moves: torque is not touched. Use it to check
-         wiring, ids and the baud rate before writing a robot YAML.
+  scan   list the servos on a bus and each one's id, model, firmware, present position and
+         hardware error / status bits. Use it to check wiring, ids and the baud rate before
+         writing a robot YAML.
            dynamixel:PORT[@BAUD]  one broadcast ping (Protocol 2.0), then a read per servo;
+                                  nothing moves, torque is not touched;
            feetech:PORT[@BAUD]    a ping per id (scservo_sdk has no broadcast ping): each id
                                   that does not answer costs one status timeout (~35 ms at the
-                                  adapter's default 16 ms latency timer), so --ids narrows it.
-         MIT-mode CAN motors are not scanned: the protocol has no harmless query (a motor answers
-         only the frames that enter MIT mode, which arms it, or commands, which move it).
+                                  adapter's default 16 ms latency timer), so --ids narrows it;
+                                  nothing moves, torque is not touched;
+           can:INTERFACE:CHANNEL  MIT-mode motors (T-Motor / CubeMars AK, Damiao): the protocol
+                                  has no pure query, so each id (--ids, default 1-32) gets the
+                                  exit-MIT-mode frame (disable), which every such firmware
+                                  answers with its state: nothing moves, but a motor that
+                                  something else is driving goes limp, so scan a robot at rest.
+                                  --model NAME decodes the positions in that model's ranges.
 """
 
 EXAMPLES = """\
@@ -29,6 +37,7 @@ examples:
   speechact bus scan --bus dynamixel:/dev/ttyUSB0 --latency-ms 1   adapter latency timer set to 1 ms
   speechact bus scan --bus feetech:/dev/ttyACM0 --ids 1-6       an SO-101 arm (STS3215, 1 Mbps)
   speechact bus scan --bus feetech:/dev/ttyUSB0 --series scs    SCS servos (big-endian)
+  speechact bus scan --bus can:socketcan:can0 --ids 1-8 --model DM-J4310   Damiao motors 1..8
 """
 
 
@@ -43,27 +52,30 @@ def register(sub) -> None:
     bsub = p.add_subparsers(dest="bus_command", metavar="ACTION")
     s = bsub.add_parser(
         "scan",
-        help="list the servos on a Dynamixel or Feetech port",
+        help="list the servos on a Dynamixel or Feetech port or the MIT motors on a CAN bus",
         description=DESCRIPTION,
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     s.add_argument(
-        "--bus", required=True, metavar="dynamixel:PORT[@BAUD] | feetech:PORT[@BAUD]", help="the port to scan"
+        "--bus",
+        required=True,
+        metavar="dynamixel:PORT[@BAUD] | feetech:PORT[@BAUD] | can:INTERFACE:CHANNEL",
+        help="the bus to scan",
     )
     s.add_argument(
         "--latency-ms",
         type=float,
         default=16.0,
-        help="the USB adapter's latency timer (default 16, the FTDI default)",
+        help="serial buses: the USB adapter's latency timer (default 16, the FTDI default)",
     )
-    s.add_argument("--ids", metavar="A-B", help="feetech: the ids to ping (default 0-252)")
+    s.add_argument("--ids", metavar="A-B", help="feetech, can: the ids to ask (default 0-252; can: 1-32)")
     s.add_argument(
         "--series",
         choices=("sts", "scs"),
-        default="sts",
         help="feetech: STS/SMS servos (little-endian, the default) or SCS servos (big-endian)",
     )
+    s.add_argument("--model", metavar="NAME", help="can: the MIT model whose ranges decode the positions")
     s.add_argument("--json", action="store_true", help="print JSON instead of a table")
     s.set_defaults(func=run_scan)
     p.set_defaults(func=lambda args: _usage(p))
@@ -91,47 +103,60 @@ def parse_ids(text: str | None) -> range:
 
 def run_scan(args) -> int:
     from speechact.driver.bus.base import BusDisconnected
+    from speechact.driver.bus.registry import BUS_KINDS, ScanOptions, bus_kind
     from speechact.driver.bus.spec import parse_bus_spec
 
     spec = parse_bus_spec(args.bus)
-    if spec.kind not in ("dynamixel", "feetech"):
-        raise InputError(
-            f"--bus {args.bus!r}: scan needs dynamixel:PORT[@BAUD] or feetech:PORT[@BAUD] (MIT-mode CAN "
-            "motors only answer frames that enable or move them, so they are not scanned)"
-        )
-    if spec.kind == "dynamixel" and (args.ids or args.series != "sts"):
-        raise InputError("--ids and --series apply to feetech:PORT scans (Dynamixel uses a broadcast ping)")
-    baud = spec.baud or 1_000_000
+    if spec.kind == "mock":
+        raise InputError("--bus mock: scan the port or channel that `speechact mock-bus` prints")
+    kind = bus_kind(spec.kind)
+    given = {"ids": args.ids, "series": args.series, "model": args.model}
+    for opt, value in given.items():
+        if value is not None and opt not in kind.scan_options:
+            takers = " and ".join(k.name for k in BUS_KINDS.values() if opt in k.scan_options)
+            raise InputError(f"--{opt} applies to {takers} scans, not to {spec.kind}")
+    options = ScanOptions(
+        latency_ms=args.latency_ms,
+        ids=parse_ids(args.ids) if args.ids else None,
+        series=args.series,
+        model=args.model,
+    )
     try:
-        if spec.kind == "dynamixel":
-            from speechact.driver.bus.dynamixel import scan
-
-            found = scan(spec.port, baud, latency_timer_ms=args.latency_ms)
-        else:
-            from speechact.driver.bus.feetech import scan
-
-            ids = parse_ids(args.ids)
-            found = scan(spec.port, baud, ids=ids, series=args.series, latency_timer_ms=args.latency_ms)
+        found, where = kind.scan_fn()(spec, options)
     except BusDisconnected as e:
         raise InputError(str(e)) from None
+    rows = [dataclasses.asdict(r) for r in found]
     if args.json:
-        print(json.dumps([r.__dict__ for r in found], indent=1))
+        print(json.dumps(rows, indent=1))
         return 0 if found else 1
-    if found:
-        errs = "hardware_error" if spec.kind == "dynamixel" else "status"
-        head = ("id", "model", "number", "fw", "position_rad", "deg", errs)
-        print(f"{head[0]:>3}  {head[1]:<12} {head[2]:>6} {head[3]:>5} {head[4]:>12} {head[5]:>7}  {head[6]}")
-        for r in found:
-            pos = (
-                f"{r.position_rad:12.4f} {math.degrees(r.position_rad):7.1f}"
-                if r.position_rad is not None
-                else " " * 20
-            )
-            bits = r.hardware_error if spec.kind == "dynamixel" else r.status
-            model = r.model or "unknown"
-            print(
-                f"{r.servo_id:>3}  {model:<12} {r.model_number:>6} {str(r.firmware):>5} {pos}  "
-                f"{','.join(bits) or '-'}"
-            )
-    print(f"found {len(found)} servo(s) on {spec.port} at {baud} baud")
+    if rows:
+        for line in table(rows):
+            print(line)
+    print(f"found {len(found)} servo(s) on {where}")
     return 0 if found else 1
+
+
+HEADS = {"servo_id": "id", "model_number": "number", "firmware": "fw"}
+
+
+def _cell(key: str, value) -> list[str]:
+    if key == "position_rad":
+        if value is None:
+            return ["-", "-"]
+        return [f"{value:.4f}", f"{math.degrees(value):.1f}"]
+    if value is None:
+        return ["-"]
+    if isinstance(value, list):
+        return [",".join(value) or "-"]
+    return [str(value)]
+
+
+def table(rows: list[dict]) -> list[str]:
+    """Scan results as aligned text columns (position also in degrees); the id comes first."""
+    keys = list(rows[0])
+    head = [h for k in keys for h in ([HEADS.get(k, k), "deg"] if k == "position_rad" else [HEADS.get(k, k)])]
+    cells = [[c for k in keys for c in _cell(k, r[k])] for r in rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *cells, strict=True)]
+    return [
+        "  ".join(x.ljust(w) for x, w in zip(line, widths, strict=True)).rstrip() for line in [head, *cells]
+    ]

@@ -119,50 +119,22 @@ def run(args) -> int:
 
 
 def _serve(robot, args) -> int:
-    import can
-
+    from speechact.driver.bus.registry import bus_kind
     from speechact.driver.stream import SIGNAL_EXIT, Terminated, sigterm_raises
-    from speechact.sim import dxl_chain, feetech_chain
     from speechact.sim.faults import FaultSchedule
-    from speechact.sim.mit_motors import is_interface_local, motors_for_robot
-
-    serial_chain = {"dynamixel": dxl_chain.chain_for_robot, "feetech": feetech_chain.chain_for_robot}
 
     mocks = []
     try:
         for b in robot.buses:
-            sched = FaultSchedule.parse(args.faults)
-            if b.kind in serial_chain:
-                chain = serial_chain[b.kind](robot, b.name, schedule=sched).start()
-                mocks.append(chain)
-                ids = f" --ids 0-{max(chain.servos)}" if b.kind == "feetech" else ""
-                print(
-                    f"{b.kind} bus {b.name!r}: {len(chain.servos)} servos on {chain.path}\n"
-                    f"  try: speechact bus scan --bus {b.kind}:{chain.path}@{b.baud}{ids}\n"
-                    f"       speechact stream --motion REC.npz --robot {args.robot} "
-                    f"--bus {b.kind}:{chain.path}",
-                    flush=True,
-                )
-            else:
-                try:
-                    bank = motors_for_robot(
-                        robot, b.name, schedule=sched, interface="udp_multicast", channel=args.can_channel
-                    ).start()
-                except (can.CanError, OSError) as e:
-                    why = " ".join(f"{e} {e.__cause__ or ''}".split())
-                    raise InputError(
-                        f"can bus {b.name!r}: cannot open udp_multicast:{args.can_channel} ({why}); "
-                        "without IPv6 multicast, pass an IPv4 group such as --can-channel 239.74.163.2 "
-                        "(its traffic reaches the local network)"
-                    ) from None
-                mocks.append(bank)
-                print(
-                    f"can bus {b.name!r}: {len(bank.motors)} MIT motors on udp_multicast:{args.can_channel}"
-                    f"{' (interface-local group)' if is_interface_local(args.can_channel) else ''}\n"
-                    f"  try: speechact stream --motion REC.npz --robot {args.robot} "
-                    f"--bus can:udp_multicast:{args.can_channel}",
-                    flush=True,
-                )
+            mock, text = bus_kind(b.kind).serve(
+                robot,
+                b,
+                schedule=FaultSchedule.parse(args.faults),
+                robot_path=args.robot,
+                can_channel=args.can_channel,
+            )
+            mocks.append(mock)
+            print(text, flush=True)
         t0 = time.monotonic()
         status = 0
         with sigterm_raises():
@@ -188,13 +160,7 @@ def _serve(robot, args) -> int:
 def _status(mock) -> str:
     torque = mock.torque()
     on = sum(torque.values())
-    counts = mock.counts
-    sent = (
-        sum(v for k, v in counts.items() if k.startswith("inst_"))
-        if hasattr(mock, "path")
-        else sum(m.commands for m in mock.motors.values())
-    )
-    return f"t={mock.elapsed_s():6.1f}s torque {on}/{len(torque)} packets {sent}"
+    return f"t={mock.elapsed_s():6.1f}s torque {on}/{len(torque)} packets {mock.packets_heard()}"
 
 
 def _preview(robot, args) -> int:

@@ -52,6 +52,14 @@ import numpy as np
 
 from speechact.driver.bus.base import Bus, BusError
 from speechact.driver.bus.control import BusController
+from speechact.driver.bus.registry import (  # noqa: F401 - the MOCK_* constants: their old import path
+    MOCK_LATE_MS,
+    MOCK_LATENCY_TIMER_MS,
+    MOCK_REPLY_TIMEOUT_MS,
+    MOCK_RETRIES,
+    MOCK_SETUP_LATENCY_TIMER_MS,
+    bus_kind,
+)
 from speechact.driver.bus.spec import SPEC_HELP, BusSpec, parse_bus_spec
 from speechact.driver.stream import SinkFailed
 from speechact.model.body.skeleton import Skeleton, skeleton_from_body
@@ -59,23 +67,6 @@ from speechact.model.errors import InputError
 from speechact.model.frame import MotionFrame
 from speechact.retarget_robot.description import Robot, load_robot
 from speechact.retarget_robot.retarget import Retargeter
-
-MOCK_LATENCY_TIMER_MS = 4.0  # a pseudo-terminal has no USB latency timer
-MOCK_REPLY_TIMEOUT_MS = 15.0  # in-process virtual CAN: thread scheduling, not the wire, sets the delay
-# A reply from the in-process mock chain counts as late only past this: on a loaded 2-core host the
-# mock's thread is scheduled tens of ms late while nothing is wrong with the "servo".
-MOCK_LATE_MS = 30.0
-# Tries per transaction against the in-process mock (a real bus: 2). On a loaded host the mock's
-# thread can miss a 10 ms packet timeout twice in a row at start-up, and one unanswered
-# configuration write ends the start ("write operating_mode: no reply"); the servo is not at fault.
-MOCK_RETRIES = 4
-# The status timeout at start-up (open, first read, torque on) against the in-process mock: each
-# transaction gives up the interpreter lock several times (write, select, read on both sides), and
-# behind a busy Python thread each hand-back can wait the 5 ms switch interval, so replies came
-# 10-18 ms late with one busy thread (measured; the run-time timeout is 2 x 4 + 2 = 10 ms).
-# 2 x 25 + 2 = 52 ms from open() to the first control tick and in the last round of the final
-# torque-off (whose confirmations missed too); the control loop's run keeps MOCK_LATENCY_TIMER_MS.
-MOCK_SETUP_LATENCY_TIMER_MS = 25.0
 
 
 def add_arguments(p) -> None:
@@ -205,16 +196,14 @@ def build_buses(
     initial_rad: dict[str, float] | None = None,
     bus_options: dict | None = None,
 ) -> tuple[dict[str, Bus], dict[str, object]]:
-    """Bus objects for a robot and a ``--bus`` spec: ({bus name: Bus}, {bus name: started mock})."""
-    from speechact.driver.bus.can_mit import CanMitBus
-    from speechact.driver.bus.dynamixel import DynamixelBus
-    from speechact.driver.bus.feetech import FeetechBus
+    """Bus objects for a robot and a ``--bus`` spec: ({bus name: Bus}, {bus name: started mock}).
 
-    serial_bus = {"dynamixel": DynamixelBus, "feetech": FeetechBus}
-
+    Each bus's kind is looked up in the bus-kind registry (``driver.bus.registry``): its driver
+    class, how ``--bus`` overrides the description, and its protocol-level mock."""
     buses: dict[str, Bus] = {}
     mocks: dict[str, object] = {}
     opts = dict(bus_options or {})
+    kinds = {b.name: bus_kind(b.kind) for b in robot.buses}
     if spec is not None and spec.kind != "mock":
         if len(robot.buses) != 1:
             raise InputError(
@@ -224,55 +213,22 @@ def build_buses(
         b = robot.buses[0]
         if b.kind != spec.kind:
             raise InputError(f"--bus {spec.kind}:...: robot {robot.name!r}'s bus {b.name!r} is {b.kind}")
-        if spec.kind in serial_bus:
-            robot = robot.with_bus(b.name, port=spec.port, **({"baud": spec.baud} if spec.baud else {}))
-        else:
-            robot = robot.with_bus(b.name, interface=spec.interface, channel=spec.channel)
+        robot = kinds[b.name].override(robot, b, spec)
     try:
         for b in robot.buses:
+            kind = kinds[b.name]
             joints = robot.joints_on(b.name)
-            init = {j.id: initial_rad[j.name] for j in joints if initial_rad and j.name in initial_rad}
+            options = dict(opts)
             if spec is not None and spec.kind == "mock":
                 from speechact.sim.faults import FaultSchedule
 
-                sched = FaultSchedule.parse(faults)
-                if b.kind in serial_bus:
-                    if b.kind == "dynamixel":
-                        from speechact.sim.dxl_chain import chain_for_robot
-                    else:
-                        from speechact.sim.feetech_chain import chain_for_robot
-
-                    chain = chain_for_robot(robot, b.name, initial_rad=init, schedule=sched).start()
-                    mocks[b.name] = chain
-                    buses[b.name] = serial_bus[b.kind](
-                        b,
-                        joints,
-                        port=chain.path,
-                        latency_timer_ms=MOCK_LATENCY_TIMER_MS,
-                        **{
-                            "late_ms": MOCK_LATE_MS,
-                            "retries": MOCK_RETRIES,
-                            "setup_latency_timer_ms": MOCK_SETUP_LATENCY_TIMER_MS,
-                            **opts,
-                        },
-                    )
-                else:
-                    from speechact.sim.mit_motors import motors_for_robot
-
-                    bank = motors_for_robot(robot, b.name, initial_rad=init, schedule=sched).start()
-                    mocks[b.name] = bank
-                    buses[b.name] = CanMitBus(
-                        b,
-                        joints,
-                        interface="virtual",
-                        channel=bank.channel,
-                        reply_timeout_ms=MOCK_REPLY_TIMEOUT_MS,
-                        **opts,
-                    )
-            elif b.kind in serial_bus:
-                buses[b.name] = serial_bus[b.kind](b, joints, **opts)
-            else:
-                buses[b.name] = CanMitBus(b, joints, **opts)
+                init = {j.id: initial_rad[j.name] for j in joints if initial_rad and j.name in initial_rad}
+                mock, mock_options = kind.mock(
+                    robot, b.name, initial_rad=init, schedule=FaultSchedule.parse(faults)
+                )
+                mocks[b.name] = mock
+                options = {**mock_options, **opts}
+            buses[b.name] = kind.driver_cls()(b, joints, **options)
     except BaseException:
         for m in mocks.values():
             m.close()
@@ -282,14 +238,7 @@ def build_buses(
 
 def guard_target(bus: Bus):
     """What the bus guard needs to reach a bus's servos after this process is gone."""
-    from speechact.driver.bus.guard import GuardTarget
-
-    ids = tuple(bus.servo_ids)
-    if bus.kind == "dynamixel":
-        return GuardTarget("dynamixel", ids, port=bus.port_name, baud=bus.baud)
-    if bus.kind == "feetech":
-        return GuardTarget("feetech", ids, port=bus.port_name, baud=bus.baud, series=bus.series.name)
-    return GuardTarget("can", ids, interface=bus.interface, channel=bus.channel, bitrate=bus.bitrate)
+    return bus_kind(bus.kind).guard(bus)
 
 
 def frame_targets(retargeter: Retargeter, frame: MotionFrame, skeleton: Skeleton | None = None) -> np.ndarray:
@@ -402,7 +351,7 @@ class RobotSink:
                     joints,
                     self.robot.safety,
                     b.control_hz,
-                    read_every=b.read_every if b.kind != "can" else 1,
+                    read_every=1 if bus_kind(b.kind).answers_every_write else b.read_every,
                     name=b.name,
                     clock=self._clock,
                 )

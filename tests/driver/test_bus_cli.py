@@ -41,7 +41,9 @@ def test_bus_scan_lists_every_servo(capsys):
 @pytest.mark.parametrize(
     "argv, word",
     [
-        (["bus", "scan", "--bus", "can:socketcan:can0"], "dynamixel:PORT"),
+        (["bus", "scan", "--bus", "can:speechact-no-such-interface:can0"], "speechact-no-such-interface"),
+        (["bus", "scan", "--bus", "rs485:/dev/ttyUSB0"], "known: mock, can, dynamixel, feetech"),
+        (["bus", "scan", "--bus", "mock"], "mock-bus"),
         (["bus", "scan", "--bus", "dynamixel:/dev/speechact-missing"], "speechact-missing"),
         (["mock-bus", "--robot", str(DXL), "--faults", "silent:x"], "silent:x"),
         (["mock-bus", "--robot", str(DXL), "--preview", "x.png"], "--motion"),

@@ -41,7 +41,7 @@ def test_feetech_scan_lists_every_servo(capsys):
         (["bus", "scan", "--bus", "feetech:/dev/x", "--ids", "9-3"], "--ids"),
         (["bus", "scan", "--bus", "feetech:/dev/x@76800"], "76800"),
         (["bus", "scan", "--bus", "dynamixel:/dev/x", "--ids", "1-3"], "feetech"),
-        (["bus", "scan", "--bus", "can:socketcan:can0"], "MIT-mode"),
+        (["bus", "scan", "--bus", "feetech:/dev/x", "--model", "AK80-6"], "--model applies to can"),
     ],
 )
 def test_bad_scan_arguments_give_one_line_errors(argv, word, capsys):
@@ -50,11 +50,11 @@ def test_bad_scan_arguments_give_one_line_errors(argv, word, capsys):
     assert rc == 2 and len(err.splitlines()) == 1 and word in err, err
 
 
-def test_scan_help_says_why_can_is_not_scanned(capsys):
+def test_scan_help_says_how_can_is_scanned(capsys):
     with pytest.raises(SystemExit):
         main(["bus", "scan", "--help"])
     out = capsys.readouterr().out
-    assert "feetech:PORT" in out and "no harmless query" in out
+    assert "feetech:PORT" in out and "can:INTERFACE:CHANNEL" in out and "goes limp" in out
 
 
 def test_mock_bus_serves_a_feetech_chain_that_another_process_can_scan(capsys):
