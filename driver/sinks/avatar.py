@@ -41,7 +41,7 @@ def add_arguments(p) -> None:
     g = p.add_argument_group(
         "avatar",
         "Stream to virtual avatars. The WebSocket protocol (hello, JSON or binary frames) is "
-        "documented in speechact/driver/sinks/ws.py, the VMC mapping in sinks/vmc.py.",
+        "documented in speechact/driver/sinks/avatar_protocol.py, the VMC mapping in sinks/vmc.py.",
     )
     g.add_argument(
         "--ws",
