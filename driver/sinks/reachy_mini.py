@@ -149,9 +149,9 @@ class ReachyMiniBus(Bus):
         pose, antennas, body_yaw = command_pose(q)
         try:
             self.mini.set_target(head=pose, antennas=antennas, body_yaw=body_yaw)
-        except ConnectionError as e:
+        except Exception as e:  # ConnectionError, or the WebSocket's own ConnectionClosed
             self._lost = True
-            raise BusDisconnected(f"{self.where}: {e}") from None
+            raise BusDisconnected(f"{self.where}: link lost ({type(e).__name__}: {e})") from None
 
     def set_torque(self, enabled: bool) -> None:
         if enabled:
@@ -166,7 +166,7 @@ class ReachyMiniBus(Bus):
         try:
             self.mini.disable_motors()
             self.torque_off_sent = True
-        except ConnectionError:
+        except Exception:  # the link is gone: nothing reaches the daemon
             return
         if self._motors_disabled():
             self.torque_off_unconfirmed = ()

@@ -39,8 +39,8 @@ VMAX = np.array([a.max_velocity_rad_s for a in rm.LIMITS])
 NEUTRAL = rm.neutral()
 DAEMON_START_S = 60.0  # a loaded 2-core host: imports (gi, GStreamer, onnxruntime) take seconds
 
-# Loads this tree's speechact packages (setup.py's folder map) in the other Python, then runs the CLI.
-BOOT = """
+# Loads this tree's speechact packages (setup.py's folder map) in the other Python.
+LOAD = """
 import importlib.util, sys
 root = sys.argv[1]
 sys.path.insert(0, root)
@@ -55,10 +55,45 @@ for name, folder in FOLDERS.items():
     if "." in name:
         parent, _, child = name.rpartition(".")
         setattr(sys.modules[parent], child, mod)
+"""
+# ... then runs the CLI with the remaining arguments.
+BOOT = (
+    LOAD
+    + """
 from speechact.driver.cli import main
 sys.argv = ["speechact", *sys.argv[2:]]
 sys.exit(main())
 """
+)
+# The sink through its Python API: frames for 1.5 s, none for 2 s (the watchdog), frames again.
+WATCHDOG = (
+    LOAD
+    + """
+import json, time
+import numpy as np
+from speechact.driver.sinks.reachy_mini import ReachyMiniSink
+from speechact.model.frame import MotionFrame
+port, take = int(sys.argv[2]), sys.argv[3]
+z = np.load(take)
+sink = ReachyMiniSink("127.0.0.1", port)
+sink.open()
+def play(first, n):
+    t0 = time.monotonic()
+    for i in range(first, first + n):
+        sink.write(MotionFrame(i / 30, z["poses"][i], z["trans"][i], z["expressions"][i], index=i,
+                               speech_prob=0.8))
+        time.sleep(max(0.0, t0 + (i - first + 1) / 30 - time.monotonic()))
+try:
+    play(0, 45)
+    print("PAUSE", flush=True)
+    time.sleep(2.0)
+    print("RESUME", flush=True)
+    play(45, 45)
+finally:
+    sink.close()
+print(json.dumps(sink.stats()["buses"]["reachy-mini"]), flush=True)
+"""
+)
 
 
 def _reachy_python() -> str | None:
@@ -301,3 +336,34 @@ def test_daemon_gone_mid_stream_stops_the_stream_with_a_message(tmp_path):
         d.stop()
     assert p.returncode == 1, err[-3000:]
     assert "reachy-mini" in err and ("lost" in err.lower() or "connect" in err.lower()), err[-3000:]
+
+
+def test_watchdog_eases_to_neutral_with_motors_on_when_frames_stop(daemon):
+    cmd = [PY, "-c", WATCHDOG, str(ROOT), str(daemon.port), str(TAKE)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "PAUSE", p.stderr.read()[-3000:]
+        moving = daemon.present()
+        # watchdog (300 ms) + the ease at 0.3 of the limits from wherever the take had the head
+        time.sleep(1.6)
+        paused = daemon.present()
+        paused_motors = daemon.motors()
+        assert p.stdout.readline().strip() == "RESUME"
+        time.sleep(0.8)
+        resumed = daemon.present()
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, err[-3000:]
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["watchdog_trips"] >= 1 and stats["limit_violations"] == 0
+    assert stats["velocity_violations"] == 0 and stats["acceleration_violations"] == 0
+    # the antennas were out (speech_prob 0.8) before the pause, at neutral during it, out again after
+    assert moving[rm.L_ANT] > NEUTRAL[rm.L_ANT] + 0.2
+    np.testing.assert_allclose(paused, NEUTRAL, atol=0.05)
+    assert paused_motors == "enabled"  # the watchdog holds neutral; it does not let go
+    assert resumed[rm.L_ANT] > NEUTRAL[rm.L_ANT] + 0.1
+    _at_neutral(daemon)
+    assert daemon.motors() == "disabled"
