@@ -18,8 +18,13 @@ lambda raised when a step does not lower the cost and lowered when it does; at m
 
 Continuity: each solve starts from the previous frame's answer (``ArmIk.__call__``), so the arm
 follows the nearest solution and does not flip between frames; the damping holds a joint that
-the targets do not determine (shoulder yaw with a straight elbow) where it was. Deterministic:
-the same targets from the same state give the same angles, so offline and streaming agree.
+the targets do not determine (shoulder yaw with a straight elbow) where it was. Only when that
+answer leaves a large residual (cost above ``RESEED_COST``: more than ~3 deg off) is a second
+solve started from the middle of the joint ranges, and its answer taken only if it is much
+better (cost below ``RESEED_GAIN`` times): a far first frame, or an arm caught against a limit
+in a basin that no longer holds the human's pose (from a cold start, a fifth of far targets
+end in such a basin; the middle seed reaches them all). Deterministic: the same targets from
+the same state give the same angles, so offline and streaming agree.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ MAX_ITERATIONS = 12
 TOLERANCE_RAD = 1e-4
 DAMPING_START = 0.01  # lambda at the start of each frame's solve (residuals are unitless)
 DAMPING_MIN, DAMPING_MAX = 1e-4, 10.0
+RESEED_COST = float(np.deg2rad(3.0)) ** 2  # a residual this large tries the middle seed as well
+RESEED_GAIN = 0.25  # ... and takes its answer when its cost is below this fraction
 
 
 @dataclass(frozen=True)
@@ -126,6 +133,9 @@ class ArmIk:
         wt = self.weights
         self._w = np.repeat([wt.upper_arm, wt.forearm, wt.hand], 3)
         self._q = self.q_neutral.copy()
+        # the middle of each joint's range (the neutral where a range is unbounded)
+        mid = (self.lower + self.upper) / 2
+        self.q_seed = np.where(np.isfinite(mid), mid, self.q_neutral)
 
     def reset(self) -> None:
         """Forget the previous frame: the next solve starts from the neutral pose."""
@@ -211,8 +221,13 @@ class ArmIk:
         return IkResult(q, iterations, cost, at_limit)
 
     def __call__(self, u: np.ndarray, f: np.ndarray, q_other: np.ndarray | None = None) -> IkResult:
-        """Solve from the previous frame's answer and keep the new one (NaN targets keep the old)."""
+        """Solve from the previous frame's answer (and from the middle seed if that leaves a large
+        residual, see the module docstring); keep the answer (NaN targets keep the old one)."""
         res = self.solve(u, f, self._q, q_other)
+        if res.cost > RESEED_COST:
+            alt = self.solve(u, f, self.q_seed, q_other)
+            if alt.cost < RESEED_GAIN * res.cost:
+                res = alt
         if np.isfinite(res.q).all():
             self._q = res.q.copy()
         return res

@@ -89,6 +89,30 @@ def test_reaches_reachable_targets(robot):
         np.testing.assert_allclose(res.q, q_true, atol=1e-3)
 
 
+def test_far_targets_from_a_cold_start_are_reached(robot):
+    """From the neutral pose (a stream's first frame) the nearest basin can be a wrong one against
+    a limit: the middle seed gets those; a few frames finish the rest."""
+    chain = arm_chain(robot, "l")
+    lo = np.array([robot.joint(n).min_rad for n in chain.joint_names])
+    hi = np.array([robot.joint(n).max_rad for n in chain.joint_names])
+    ik = ArmIk(chain, lower=lo, upper=hi, q_neutral=np.array([0.0, 0.1, 0.0, 0.2]))
+    rng = np.random.default_rng(7)
+    worst_first, worst = 0.0, 0.0
+    for _ in range(60):
+        q_true = rng.uniform(lo + 0.05, hi - 0.05)
+        q_true[3] = max(q_true[3], 0.3)
+        u, f = segments(chain, q_true)
+        ik.reset()
+        for k in range(4):
+            res = ik(u, f)
+            ur, fr = segments(chain, res.q)
+            e = max(angle_deg(ur, u), angle_deg(fr, f))
+            if k == 0:
+                worst_first = max(worst_first, e)
+        worst = max(worst, e)
+    assert worst_first < 3.0 and worst < 0.01, (worst_first, worst)
+
+
 unit3 = st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 3).filter(lambda v: math.hypot(*v) > 0.1)
 
 
