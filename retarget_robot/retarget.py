@@ -210,8 +210,11 @@ class Retargeter:
 
     Call with ``poses`` (165,). Arm directions come from the pose's rotations and the rest
     skeleton ``rest`` (a ``speechact.model.body.skeleton.Skeleton``; default: the bundled body's,
-    ``default_skeleton()``), made left/right symmetric (see the module docstring). The output is
-    *before* the safety filter: it may exceed limits and may hold NaN.
+    ``default_skeleton()``), made left/right symmetric (see the module docstring). The arms in
+    the description's ``ik:`` section (``robot.ik``) are solved by IK on its URDF (their angles
+    stay within the joint limits; ``ik_results`` holds the last frame's solve per arm); the
+    others by the direction mapping. The output is *before* the safety filter: it may exceed
+    limits and may hold NaN.
     """
 
     def __init__(self, robot: Robot, rest=None) -> None:
