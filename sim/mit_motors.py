@@ -41,7 +41,6 @@ import os
 import socket
 import struct
 import sys
-import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -58,11 +57,12 @@ from speechact.retarget_robot.actuators import (
     pack_mit_reply,
     unpack_mit_command,
 )
+from speechact.sim.base import UNIT_FAULTS, SimBank
 from speechact.sim.faults import FaultSchedule
 
 STATE_DISABLED, STATE_ENABLED, STATE_COMM_LOST = 0x0, 0x1, 0xD
 FAULT_STATES = {"overheat": 0xB, "overload": 0xE}
-MOTOR_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject")
+MOTOR_FAULTS = UNIT_FAULTS
 
 
 @dataclass
@@ -183,7 +183,7 @@ def host_local_udp(bus: can.BusABC) -> None:
         sock.close()  # the duplicate descriptor; python-can's own stays open
 
 
-class MitMotorBank:
+class MitMotorBank(SimBank):
     """MIT motors on one virtual CAN channel, served by a background thread.
 
     motors: [(id, model name, reply id)]. ``interface``/``channel``: the python-can bus to serve
@@ -191,6 +191,8 @@ class MitMotorBank:
     another process on this machine, ``udp_multicast`` with a multicast group as the channel
     (on ``port``), its socket kept to this host by ``host_local_udp``.
     """
+
+    thread_name = "sim-mit-motors"
 
     def __init__(
         self,
@@ -204,6 +206,7 @@ class MitMotorBank:
         clock=time.monotonic,
         port: int = UDP_MULTICAST_PORT,
     ) -> None:
+        super().__init__(schedule=schedule, clock=clock)
         self.interface = interface
         self.port = port
         self.channel = channel or f"speechact-mock-{uuid.uuid4().hex[:8]}"
@@ -216,17 +219,13 @@ class MitMotorBank:
                 m.p_rad = float(initial_rad[mid])
             self.motors[mid] = m
         self.motor_timeout_s = motor_timeout_ms / 1000.0
-        self.schedule = schedule or FaultSchedule()
-        self._clock = clock
-        self._lock = threading.RLock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._bus: can.BusABC | None = None
         self.vanished = False
-        self._t0 = clock()
-        self.counts: dict[str, int] = {}
 
-    def start(self) -> MitMotorBank:
+    def units(self) -> dict:
+        return self.motors
+
+    def _open_link(self) -> None:
         if self.interface == "udp_multicast":
             # hop_limit=0 is python-can's own argument; host_local_udp narrows the rest.
             self._bus = can.Bus(interface=self.interface, channel=self.channel, port=self.port, hop_limit=0)
@@ -237,35 +236,14 @@ class MitMotorBank:
                 raise
         else:
             self._bus = can.Bus(interface=self.interface, channel=self.channel, receive_own_messages=False)
-        self._t0 = self._clock()
-        self._thread = threading.Thread(target=self._run, name="sim-mit-motors", daemon=False)
-        self._thread.start()
-        return self
 
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _close_link(self) -> None:
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
 
-    def __enter__(self) -> MitMotorBank:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def set_fault(self, kind: str, motor_id: int, active: bool = True, value: float = 0.0) -> None:
-        if kind not in MOTOR_FAULTS:
-            raise ValueError(f"unknown motor fault {kind!r}; known: {MOTOR_FAULTS}")
-        with self._lock:
-            m = self.motors[motor_id]
-            if active:
-                m.faults[kind] = value
-            else:
-                m.faults.pop(kind, None)
+    def _schedule_vanish(self, active: bool) -> None:
+        self.vanished = active
 
     def vanish(self) -> None:
         with self._lock:
@@ -275,15 +253,9 @@ class MitMotorBank:
         with self._lock:
             self.vanished = False
 
-    def elapsed_s(self) -> float:
-        return self._clock() - self._t0
-
     def packets_heard(self) -> int:
         """Commands the motors have taken (for ``mock-bus``'s status line)."""
         return sum(m.commands for m in self.motors.values())
-
-    def _count(self, key: str) -> None:
-        self.counts[key] = self.counts.get(key, 0) + 1
 
     def _run(self) -> None:
         last = self._clock()
@@ -297,14 +269,7 @@ class MitMotorBank:
             now = self._clock()
             replies = []
             with self._lock:
-                for kind, target, value, active in self.schedule.changes(now - self._t0):
-                    if kind == "vanish":
-                        self.vanished = active
-                    elif target is None:
-                        for mid in self.motors:
-                            self.set_fault(kind, mid, active, value)
-                    elif target in self.motors:
-                        self.set_fault(kind, target, active, value)
+                self._apply_schedule(now - self._t0)
                 for m in self.motors.values():
                     self._faults_and_timeout(m, now)
                     m.step(now - last)

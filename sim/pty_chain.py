@@ -19,15 +19,16 @@ import time
 import tty
 from pathlib import Path
 
+from speechact.sim.base import UNIT_FAULTS, SimBank
 from speechact.sim.faults import FaultSchedule
 
-SERVO_FAULTS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject")
+SERVO_FAULTS = UNIT_FAULTS
 
 
-class PtyChain:
+class PtyChain(SimBank):
     """Servos behind one pseudo-terminal, served by a background thread (see the module docstring).
 
-    Use as a context manager, or ``start()`` and ``close()``.
+    Use as a context manager, or ``start()`` and ``close()`` (``sim.base.SimBank``).
     """
 
     link_prefix = "speechact-chain-"
@@ -41,39 +42,30 @@ class PtyChain:
         link_dir: str | Path | None = None,
         clock=time.monotonic,
     ) -> None:
+        super().__init__(schedule=schedule, clock=clock)
         self.servos: dict = getattr(self, "servos", {})
-        self.schedule = schedule or FaultSchedule()
-        self._clock = clock
         self._own_dir = link_dir is None
         self._dir = Path(link_dir) if link_dir else Path(tempfile.mkdtemp(prefix=self.link_prefix))
         self.path = str(self._dir / self.link_name)
-        self._lock = threading.RLock()
         self._master: int | None = None
         self._slave: int | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._t0 = clock()
         self._vanished = False
         self._port_wanted: bool | None = None
         self._port_applied = threading.Event()
-        self.counts: dict[str, int] = {}
         self.goal_log: list[tuple[float, int, int]] | None = None  # (t, id, ticks) when recording
 
-    # ----- lifecycle
-    def start(self):
+    # ----- lifecycle (``SimBank``)
+    def units(self) -> dict:
+        return self.servos
+
+    def _open_link(self) -> None:
         self._open_pty()
-        self._t0 = self._clock()
+
+    def _started(self) -> None:
         for s in self.servos.values():
             s.last_packet_s = self._t0
-        self._thread = threading.Thread(target=self._run, name=self.thread_name, daemon=False)
-        self._thread.start()
-        return self
 
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _close_link(self) -> None:
         self._close_pty()
         try:
             Path(self.path).unlink(missing_ok=True)
@@ -81,12 +73,6 @@ class PtyChain:
                 self._dir.rmdir()
         except OSError:
             pass
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _open_pty(self) -> None:
         master, slave = pty.openpty()
@@ -108,17 +94,6 @@ class PtyChain:
         self._master = self._slave = None
 
     # ----- faults
-    def set_fault(self, kind: str, servo_id: int, active: bool = True, value: float = 0.0) -> None:
-        """Turn a servo fault on or off (``late``: ``value`` ms of reply delay)."""
-        if kind not in SERVO_FAULTS:
-            raise ValueError(f"unknown servo fault {kind!r}; known: {SERVO_FAULTS}")
-        with self._lock:
-            s = self.servos[servo_id]
-            if active:
-                s.faults[kind] = value
-            else:
-                s.faults.pop(kind, None)
-
     def vanish(self, wait: bool = True) -> None:
         """The port disappears (USB unplugged): the pty closes and its path goes away."""
         self._request_port(False, wait)
@@ -155,20 +130,10 @@ class PtyChain:
     def vanished(self) -> bool:
         return self._vanished
 
-    def _apply_schedule(self, t: float) -> None:
-        for kind, target, value, active in self.schedule.changes(t):
-            if kind == "vanish":
-                self._port_wanted = not active
-            elif target is None:
-                for sid in self.servos:
-                    self.set_fault(kind, sid, active, value)
-            elif target in self.servos:
-                self.set_fault(kind, target, active, value)
+    def _schedule_vanish(self, active: bool) -> None:
+        self._port_wanted = not active
 
     # ----- serving
-    def _count(self, key: str) -> None:
-        self.counts[key] = self.counts.get(key, 0) + 1
-
     def _take_packet(self, buf: bytearray) -> bytes | None:
         raise NotImplementedError
 
@@ -253,9 +218,6 @@ class PtyChain:
     def register(self, servo_id: int, name: str) -> int:
         with self._lock:
             return self.servos[servo_id].get(name)
-
-    def elapsed_s(self) -> float:
-        return self._clock() - self._t0
 
     def packets_heard(self) -> int:
         """Instruction packets the chain has heard (for ``mock-bus``'s status line)."""

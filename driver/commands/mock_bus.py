@@ -86,7 +86,14 @@ def register(sub) -> None:
     )
     p.add_argument("--robot", required=True, metavar="ROBOT.yaml", help="robot description")
     p.add_argument("--faults", metavar="SPEC", help="inject faults (see below)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument(
+        "--duration-s",
+        "--duration",
+        dest="duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds (default: until Ctrl-C; --duration is the old spelling)",
+    )
     p.add_argument(
         "--can-channel",
         default=DEFAULT_CAN_GROUP,
@@ -109,7 +116,7 @@ def run(args) -> int:
             raise InputError("--preview and --motion go together")
         return _preview(robot, args)
     if args.duration is not None and args.duration <= 0:
-        raise InputError(f"--duration must be > 0 seconds, got {args.duration}")
+        raise InputError(f"--duration-s must be > 0 seconds, got {args.duration}")
     FaultSchedule.parse(args.faults)
     if any(b.kind == "can" for b in robot.buses):
         note = check_can_group(args.can_channel)
