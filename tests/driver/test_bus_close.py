@@ -16,6 +16,10 @@ from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.sim import dxl_chain, feetech_chain, mit_motors
 
 KINDS = ["dynamixel", "feetech", "can"]
+SERIAL = {
+    "dynamixel": ("dxl_upper_body", dxl_chain, DynamixelBus),
+    "feetech": ("so101_follower", feetech_chain, FeetechBus),
+}
 # Scheduling slack on a loaded 2-core host, on top of the bound the bus promises (its time
 # limit plus one reply timeout).
 SLACK_S = 0.5
@@ -25,21 +29,11 @@ def _rig(kind: str, *, torque_off_timeout_s: float = 2.0, reply_ms: float = 20.0
     """(bus, mock, robot, one reply timeout in s): a started mock and a bus on it, not opened.
     ``reply_ms`` sets the status / reply timeout, long enough that a chain that stopped
     answering would overrun the time limit without it."""
-    if kind == "dynamixel":
-        robot = load_robot(example_robot_path("dxl_upper_body"))
-        mock = dxl_chain.chain_for_robot(robot).start()
-        bus = DynamixelBus(
-            robot.buses[0],
-            robot.joints,
-            port=mock.path,
-            latency_timer_ms=reply_ms / 2,
-            torque_off_timeout_s=torque_off_timeout_s,
-        )
-        return bus, mock, robot, (reply_ms + 2.0) / 1000.0
-    if kind == "feetech":
-        robot = load_robot(example_robot_path("so101_follower"))
-        mock = feetech_chain.chain_for_robot(robot).start()
-        bus = FeetechBus(
+    if kind in SERIAL:
+        example, chains, driver = SERIAL[kind]
+        robot = load_robot(example_robot_path(example))
+        mock = chains.chain_for_robot(robot).start()
+        bus = driver(
             robot.buses[0],
             robot.joints,
             port=mock.path,
