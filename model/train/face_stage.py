@@ -10,16 +10,15 @@ import numpy as np
 import torch
 
 from speechact.model.body import layout
-from speechact.model.data.beat2 import Beat2Windows
 from speechact.model.data.motion import SAMPLES_PER_FRAME
 from speechact.model.face import FaceGenerator
 from speechact.model.features import mfcc_frames
 from speechact.model.losses import (
     face_loss,
 )
-from speechact.model.train.data import StageData, _crop, _strided, check_batch, check_windows
+from speechact.model.train.data import StageData, _crop, _strided, check_windows
 from speechact.model.train.distributed import Dist
-from speechact.model.train.stage import Stage, _common_config, _mean_dicts, _val_takes
+from speechact.model.train.stage import Stage, _common_config, _mean_dicts, stage_windows
 from speechact.model.train_config import Recipe
 
 
@@ -40,13 +39,9 @@ class FaceStage(Stage):
         d = recipe.data
         feat = functools.partial(mfcc_frames, cfg=mc.features) if cfg.encoder == "mfcc" else None
         kw = dict(feature_fn=feat, speakers=data.speaker_ids)
-        self.train_set = Beat2Windows(
-            data.train_takes, d.window_frames, d.stride_frames, mirror=d.mirror, **kw
+        self.train_set, self.val_clips = stage_windows(
+            recipe, data, world, self.name, d.window_frames, d.stride_frames, mc.vqvae.w_m, **kw
         )
-        check_batch(recipe, self.name, len(self.train_set), world.world)
-        vt = _val_takes(data, self.t)
-        val = Beat2Windows(vt, mc.vqvae.w_m, 1 << 30, **kw) if vt else None
-        self.val_clips = val.clips if val else []
         face = FaceGenerator(cfg)
         clips = self.train_set.clips
         face.set_normalization(

@@ -8,7 +8,7 @@ from torch import nn
 
 from speechact.model.body import layout
 from speechact.model.data.beat2 import Beat2Take, Beat2Windows
-from speechact.model.train.data import StageData
+from speechact.model.train.data import StageData, check_batch
 from speechact.model.train.distributed import Dist
 from speechact.model.train_config import Recipe
 
@@ -65,6 +65,19 @@ def _common_config(recipe: Recipe, data: StageData, stage: str) -> dict:
 
 def _val_takes(data: StageData, stage_cfg) -> list[Beat2Take]:
     return data.val_takes[: stage_cfg.val_clips]
+
+
+def stage_windows(
+    recipe: Recipe, data: StageData, world: Dist, stage: str, frames: int, stride: int, w_m: int, **kw
+) -> tuple[Beat2Windows, list[dict]]:
+    """A stage's training windows (``frames`` long every ``stride``, mirrored per the recipe;
+    checked against ``<stage>.batch_size``) and its held-out clips, each whole (one window cut to a
+    multiple of ``w_m``). ``kw``: the ``Beat2Windows`` options (point set, features, speakers)."""
+    train = Beat2Windows(data.train_takes, frames, stride, mirror=recipe.data.mirror, **kw)
+    check_batch(recipe, stage, len(train), world.world)
+    vt = _val_takes(data, recipe.stage(stage))
+    val = Beat2Windows(vt, w_m, 1 << 30, **kw) if vt else None
+    return train, (val.clips if val else [])
 
 
 def _mean_dicts(ds: list[dict[str, float]]) -> dict[str, float]:

@@ -20,12 +20,11 @@ import torch.nn.functional as F
 
 from speechact.model import checkpoint as ckpt
 from speechact.model.body import layout
-from speechact.model.data.beat2 import Beat2Windows
 from speechact.model.errors import InputError
 from speechact.model.features import mfcc_frames
-from speechact.model.train.data import StageData, TakeWalkSampler, _crop, _strided, check_batch, check_windows
+from speechact.model.train.data import StageData, TakeWalkSampler, _crop, _strided, check_windows
 from speechact.model.train.distributed import Dist
-from speechact.model.train.stage import Stage, _common_config, _mean_dicts, _val_takes
+from speechact.model.train.stage import Stage, _common_config, _mean_dicts, stage_windows
 from speechact.model.train_config import Recipe
 from speechact.model.translator import (
     FeatureQueue,
@@ -136,11 +135,9 @@ class TranslatorStage(Stage):
             feature_fn=feat,
             speakers=data.speaker_ids,
         )
-        self.train_set = Beat2Windows(data.train_takes, frames, stride, mirror=d.mirror, **kw)
-        check_batch(recipe, self.name, len(self.train_set), world.world)
-        vt = _val_takes(data, self.t)
-        val = Beat2Windows(vt, vq.cfg.w_m, 1 << 30, **kw) if vt else None
-        self.val_clips = val.clips if val else []
+        self.train_set, self.val_clips = stage_windows(
+            recipe, data, world, self.name, frames, stride, vq.cfg.w_m, **kw
+        )
         self._carry: dict | None = None  # carry_state: the last step's state, rows' next start, codes
         self._carry_next: dict | None = None
         self._position = 0  # carry_state: window index of the current chunk (all rows in step)

@@ -12,7 +12,6 @@ from torch import nn
 
 from speechact.model.body.models import load_body_model
 from speechact.model.body.points import make_point_set
-from speechact.model.data.beat2 import Beat2Windows
 from speechact.model.errors import InputError
 from speechact.model.gp import PointsToSMPLX
 from speechact.model.losses import (
@@ -25,9 +24,9 @@ from speechact.model.losses import (
     reconstruction_loss,
 )
 from speechact.model.metrics import HEAD_ARM_JOINTS
-from speechact.model.train.data import StageData, _crop, _strided, check_batch, check_windows
+from speechact.model.train.data import StageData, _crop, _strided, check_windows
 from speechact.model.train.distributed import Dist
-from speechact.model.train.stage import Stage, _common_config, _mean_dicts, _val_takes
+from speechact.model.train.stage import Stage, _common_config, _mean_dicts, stage_windows
 from speechact.model.train_config import Recipe
 from speechact.model.vqvae import VQVAE
 
@@ -96,13 +95,9 @@ class VQVAEStage(Stage):
         d = recipe.data
         cache = out_dir / "cache"
         kw = dict(point_set=self.point_set, body=body, cache_dir=cache, speakers=data.speaker_ids)
-        self.train_set = Beat2Windows(
-            data.train_takes, d.window_frames, d.stride_frames, mirror=d.mirror, **kw
+        self.train_set, self.val_clips = stage_windows(
+            recipe, data, world, self.name, d.window_frames, d.stride_frames, mc.vqvae.w_m, **kw
         )
-        check_batch(recipe, self.name, len(self.train_set), world.world)
-        vt = _val_takes(data, self.t)
-        val = Beat2Windows(vt, mc.vqvae.w_m, 1 << 30, **kw) if vt else None
-        self.val_clips = val.clips if val else []
         vq, gp = VQVAE(mc.vqvae), PointsToSMPLX(mc.gp)
         pts = _strided(self.train_set.clips, "points")  # (M, P, 3)
         vq.set_normalization(pts)
