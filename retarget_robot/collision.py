@@ -22,6 +22,23 @@ Pairs: every pair of links that are not parent and child (torso-head, torso-uppe
 upper arm-forearm and forearm-hand are joined, so not checked), minus the description's
 ``ignore`` pairs.
 
+With a URDF (``UrdfCollisionModel``, chosen by ``CollisionModel.from_robot`` when the
+description names one) the capsules come from the URDF's ``<collision>`` shapes instead, in the
+URDF's root frame and through its kinematics (the command is the URDF joint angle):
+
+- sphere: a capsule of zero length;
+- cylinder (along its z): the capsule of its radius whose caps reach its end faces;
+- box: capsules along its longest side, of radius half its thinnest side, side by side across
+  the middle side (at most that radius apart), caps reaching the end faces: the box with its
+  long edges rounded off;
+- mesh: not loaded, not checked (``robot check`` lists the links that have capsules).
+
+Pairs: every two links with capsules, except a link and its nearest ancestor with capsules
+(joined through links without collision shapes, as a shoulder's pitch/roll/yaw links are),
+links rigidly joined (no moving joint between them), and the ``ignore`` pairs (URDF link
+names). The YAML ``collision:`` section takes only ``enabled``, ``margin_m`` and ``ignore``
+then: the sizes are the URDF's.
+
 Guard (``CollisionGuard.apply``), after the safety filter's step from (q, v) to (q1, v1):
 a candidate command is *clear* when every checked pair is at least ``margin_m`` apart at the
 candidate and along its stopping path (the positions reached braking every joint by its
@@ -337,8 +354,12 @@ class CollisionModel:
         self.lever_m = lever * np.abs(self._gain)
 
     @classmethod
-    def from_robot(cls, robot, raw: dict | None = None) -> CollisionModel:
-        model = cls(robot, raw)
+    def from_robot(cls, robot, raw: dict | None = None) -> CollisionModel | UrdfCollisionModel:
+        """The robot's model (a ``UrdfCollisionModel`` when it has a URDF); its neutral pose must
+        keep every checked pair ``margin_m`` apart."""
+        model = (
+            UrdfCollisionModel(robot, raw) if getattr(robot, "urdf", None) is not None else cls(robot, raw)
+        )
         if model.enabled and len(model.link_pairs):
             c, pair = model.clearance_detail(np.array([[j.neutral_rad for j in robot.joints]]))
             if c[0] < model.margin_m:
@@ -528,7 +549,9 @@ class CollisionGuard:
         self._ref_d = d.copy()
 
 
-def _links_moved_by(model: CollisionModel, joints: set[int]) -> set[str]:
+def _links_moved_by(model, joints: set[int]) -> set[str]:
+    if isinstance(model, UrdfCollisionModel):
+        return model.links_moved_by(joints)
     moved: set[str] = set()
     if model._head is not None and any(i in joints for i, _ in model._head):
         moved.add("head")
@@ -541,3 +564,226 @@ def _links_moved_by(model: CollisionModel, joints: set[int]) -> set[str]:
             if hit:
                 moved.add(f"{s}_{name}")
     return moved
+
+
+URDF_TOP_KEYS = ("enabled", "margin_m", "ignore")
+
+
+def _shape_capsules(shape) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """(a, b, radius) capsules (link frame) of one URDF collision primitive (module docstring)."""
+    o = np.asarray(shape.origin, dtype=np.float64)
+    r_s, c = o[:3, :3], o[:3, 3]
+    if shape.kind == "sphere":
+        return [(c, c, float(shape.radius))]
+    if shape.kind == "cylinder":
+        half = max(float(shape.length) / 2 - float(shape.radius), 0.0)
+        z = r_s[:, 2]
+        return [(c - half * z, c + half * z, float(shape.radius))]
+    if shape.kind == "box":
+        h = np.asarray(shape.size, dtype=np.float64) / 2
+        thin, mid, long_ = np.argsort(h)
+        r = float(h[thin])
+        if r <= 0:
+            return []
+        half = max(float(h[long_]) - r, 0.0)
+        across = max(float(h[mid]) - r, 0.0)
+        k = int(math.ceil(2 * across / r - 1e-9)) + 1 if across > 0 else 1
+        out = []
+        for t in np.linspace(-across, across, k):
+            m = c + t * r_s[:, mid]
+            out.append((m - half * r_s[:, long_], m + half * r_s[:, long_], r))
+        return out
+    return []  # mesh: not loaded
+
+
+class UrdfCollisionModel:
+    """Capsules from a URDF's collision shapes, posed by its kinematics (see the module docstring).
+
+    Same interface as ``CollisionModel``: ``clearance(q)`` per configuration (rows of q, servo
+    rad in the robot's joint order = the URDF joint angles), ``pair_distances``, ``capsules``,
+    ``links``, ``link_pairs``, ``lever_m``, ``moving_joints``. Frame: the URDF's root link.
+    """
+
+    def __init__(self, robot, raw: dict | None = None) -> None:
+        w = "collision"
+        raw = {} if raw is None else raw
+        if not isinstance(raw, dict):
+            raise InputError(f"{w}: expected a mapping, got {raw!r}")
+        for k in raw:
+            if k not in URDF_TOP_KEYS:
+                extra = (
+                    f"; this robot's capsules come from its URDF's <collision> shapes ({robot.urdf.path})"
+                    if k in TOP_KEYS
+                    else ""
+                )
+                raise InputError(f"{w}: unknown key {k!r}{extra}; allowed: {sorted(URDF_TOP_KEYS)}")
+        enabled = raw.get("enabled", True)
+        if not isinstance(enabled, bool):
+            raise InputError(f"{w}: key 'enabled' must be true or false, got {enabled!r}")
+        self.enabled = enabled
+        self.margin_m = _num(w, "margin_m", raw.get("margin_m", DEFAULT_MARGIN_M), nonneg=True)
+        u = robot.urdf
+        self.urdf = u
+        self.joint_names = robot.joint_names
+        self.neutral_rad = np.array([j.neutral_rad for j in robot.joints])
+        self.n = n = len(robot.joints)
+        col = {name: i for i, name in enumerate(robot.joint_names)}
+
+        caps: list[Capsule] = []
+        for link in u.links:
+            for shape in u.collisions[link]:
+                for a, b, r in _shape_capsules(shape):
+                    caps.append(Capsule(link, link, tuple(map(float, a)), tuple(map(float, b)), r))
+        self.capsules = tuple(caps)
+        self.links = tuple(dict.fromkeys(c.link for c in caps))
+        has = set(self.links)
+
+        # The tree: per link, its parent joint; the joints that move each link.
+        movers: dict[str, set[int]] = {u.root: set()}  # link -> robot joints that move it
+        self._fk: list[tuple[int, int, np.ndarray, np.ndarray, int, float, float, str]] = []
+        lead_of = {}
+        for jn, uj in u.joints.items():
+            lead, mult, off = (jn, 1.0, 0.0) if uj.mimic is None else uj.mimic
+            qi = col.get(lead, -1)
+            lead_of[jn] = qi
+            moving = uj.type in ("revolute", "continuous", "prismatic") and qi >= 0
+            movers[uj.child] = movers[uj.parent] | ({qi} if moving else set())
+            self._fk.append(
+                (
+                    u.link_index(uj.parent),
+                    u.link_index(uj.child),
+                    uj.origin,
+                    uj.axis,
+                    qi if moving else -1,
+                    mult,
+                    off,
+                    uj.type,
+                )
+            )
+        self._movers = movers
+
+        def geo_parent(link: str) -> str | None:
+            while link in u.parent_joint:
+                link = u.parent_joint[link].parent
+                if link in has:
+                    return link
+            return None
+
+        gp = {link: geo_parent(link) for link in self.links}
+        ignore = raw.get("ignore", [])
+        if not isinstance(ignore, list):
+            raise InputError(f"{w}: key 'ignore' must be a list of [link, link] pairs, got {ignore!r}")
+        ignored: set[frozenset] = set()
+        for pair in ignore:
+            if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
+                raise InputError(f"{w}: key 'ignore': each entry must be [link, link], got {pair!r}")
+            for x in pair:
+                if x not in self.links:
+                    raise InputError(
+                        f"{w}: key 'ignore': link {x!r} has no collision shapes in the URDF; "
+                        f"links with capsules: {list(self.links)}"
+                    )
+            if pair[0] == pair[1] or gp.get(pair[0]) == pair[1] or gp.get(pair[1]) == pair[0]:
+                raise InputError(f"{w}: key 'ignore': {pair} are joined links (never checked)")
+            ignored.add(frozenset(pair))
+        pi, pj, names = [], [], []
+        for a in range(len(caps)):
+            for b in range(a + 1, len(caps)):
+                la, lb = caps[a].link, caps[b].link
+                if la == lb or gp[la] == lb or gp[lb] == la or frozenset((la, lb)) in ignored:
+                    continue
+                if movers[la] == movers[lb]:  # rigidly joined: their distance never changes
+                    continue
+                pi.append(a)
+                pj.append(b)
+                names.append((la, lb))
+        self._pi, self._pj = np.array(pi, dtype=int), np.array(pj, dtype=int)
+        self.pair_links = tuple(names)
+        self.link_pairs = tuple(dict.fromkeys(names))
+        self._radii = np.array([c.radius for c in caps])
+        self._rsum = self._radii[self._pi] + self._radii[self._pj]
+        self._cap_link = np.array([u.link_index(c.link) for c in caps], dtype=int)
+        ends = np.array([[c.a, c.b] for c in caps], dtype=np.float64).reshape(-1, 2, 3)
+        self._local = np.concatenate([ends, np.ones((len(caps), 2, 1))], axis=2)  # (C, 2, 4)
+        self.moving_joints = tuple(sorted({i for link in self.links for i in movers[link]}))
+
+        # lever: per joint, an upper bound (m per rad) on how far any capsule end point of the
+        # links it moves can be from its axis, whatever the other joints: the sum of the joint
+        # offsets down the tree to that link plus the end point's distance from its link origin
+        reach_to: dict[str, float] = {}
+        lever = np.zeros(n)
+        for jn, uj in u.joints.items():
+            qi = lead_of[jn]
+            if qi < 0 or uj.type not in ("revolute", "continuous", "prismatic"):
+                continue
+            gain = abs(uj.mimic[1]) if uj.mimic is not None else 1.0
+            reach_to.clear()
+            reach_to[uj.child] = 0.0
+            best = 0.0
+            stack = [uj.child]
+            while stack:
+                link = stack.pop()
+                for cj in u.joints.values():
+                    if cj.parent == link:
+                        reach_to[cj.child] = reach_to[link] + float(np.linalg.norm(cj.origin[:3, 3]))
+                        stack.append(cj.child)
+                for cap in caps:
+                    if cap.link == link:
+                        far = max(float(np.linalg.norm(cap.a)), float(np.linalg.norm(cap.b)))
+                        best = max(best, reach_to[link] + far)
+            lever[qi] += gain * (1.0 if uj.type == "prismatic" else best)
+        self.lever_m = lever
+
+    @classmethod
+    def from_robot(cls, robot, raw: dict | None = None):
+        return CollisionModel.from_robot(robot, raw)
+
+    def links_moved_by(self, joints: set[int]) -> set[str]:
+        """The capsule links that any of the robot joints (indices) ``joints`` move."""
+        return {link for link in self.links if self._movers[link] & joints}
+
+    def link_poses(self, q: np.ndarray) -> np.ndarray:
+        """(K, L, 4, 4) URDF link poses (root frame) for configurations q (K, n)."""
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        k = q.shape[0]
+        t = np.empty((k, len(self.urdf.links), 4, 4))
+        t[:, 0] = np.eye(4)
+        for parent, child, origin, axis, qi, mult, off, kind in self._fk:
+            base = t[:, parent] @ origin
+            if qi < 0:
+                t[:, child] = base
+                continue
+            v = mult * q[:, qi] + off
+            m = np.broadcast_to(np.eye(4), (k, 4, 4)).copy()
+            if kind == "prismatic":
+                m[:, :3, 3] = v[:, None] * axis
+            else:
+                x, y, z = axis
+                kk = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+                sv, cv = np.sin(v)[:, None, None], np.cos(v)[:, None, None]
+                m[:, :3, :3] = np.eye(3) + sv * kk + (1.0 - cv) * (kk @ kk)
+            t[:, child] = base @ m
+        return t
+
+    def capsule_points(self, q: np.ndarray) -> np.ndarray:
+        """(K, C, 2, 3) capsule end points (m, the URDF's root frame) for configurations q (K, n)."""
+        t = self.link_poses(q)[:, self._cap_link]  # (K, C, 4, 4)
+        return np.einsum("kcij,cej->kcei", t[:, :, :3, :], self._local)
+
+    def pair_distances(self, q: np.ndarray) -> np.ndarray:
+        """(K, P) surface distances of the checked capsule pairs (negative: overlapping)."""
+        pts = self.capsule_points(q)
+        a, b = pts[:, self._pi], pts[:, self._pj]
+        return segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - self._rsum
+
+    def clearance(self, q: np.ndarray) -> np.ndarray:
+        """(K,) the smallest surface distance over the checked pairs (inf when none)."""
+        q = np.atleast_2d(q)
+        if not len(self._pi):
+            return np.full(q.shape[0], np.inf)
+        return self.pair_distances(q).min(axis=1)
+
+    def clearance_detail(self, q: np.ndarray) -> tuple[np.ndarray, tuple[str, str]]:
+        """(clearance (K,), the closest pair of the first configuration)."""
+        d = self.pair_distances(np.atleast_2d(q))
+        return d.min(axis=1), self.pair_links[int(np.argmin(d[0]))]

@@ -34,15 +34,10 @@ safety:
   ease_speed_fraction: 0.3
   shutdown_timeout_s: 4.0
   neutral_tolerance_rad: 0.02
-# The self-collision guard's capsules, sized like the URDF's links (m).
+# The self-collision guard: capsules from the URDF's <collision> shapes (speechact robot check
+# lists them); commands that would bring two non-adjacent links closer than margin_m are stopped short.
 collision:
   margin_m: 0.02
-  shoulder_width_m: 0.30
-  torso: {width_m: 0.20, depth_m: 0.12, height_m: 0.30}
-  head: {radius_m: 0.07, neck_m: 0.11, neck_radius_m: 0.02, forward_m: 0.01}
-  upper_arm: {length_m: 0.16, radius_m: 0.025}
-  forearm: {length_m: 0.14, radius_m: 0.022}
-  hand: {length_m: 0.06, radius_m: 0.025}
 defaults:                  # XM430-W350: 4.8 rad/s no-load at 12 V; stay below it
   model: XM430-W350
   max_velocity_rad_s: 4.0
