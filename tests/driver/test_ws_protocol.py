@@ -12,23 +12,15 @@ from speechact.driver.sinks import avatar_protocol as proto
 from speechact.model.body import layout
 from speechact.model.frame import MotionFrame
 
-BLOCK_WEBSOCKETS = """
-import sys
-
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name == "websockets" or name.startswith("websockets."):
-            raise ImportError(f"websockets is blocked in this test ({name})")
-        return None
-
-sys.meta_path.insert(0, Block())
-import speechact.driver.sinks.avatar_protocol
-assert not [m for m in sys.modules if m == "websockets" or m.startswith("websockets.")]
-"""
+# In a fresh interpreter: the module and everything it imports leave websockets unloaded.
+NO_WEBSOCKETS = (
+    "import sys, speechact.driver.sinks.avatar_protocol; "
+    "assert not [m for m in sys.modules if m.split('.')[0] == 'websockets']"
+)
 
 
 def test_protocol_imports_without_websockets():
-    subprocess.run([sys.executable, "-c", BLOCK_WEBSOCKETS], check=True, timeout=120)
+    subprocess.run([sys.executable, "-c", NO_WEBSOCKETS], check=True, timeout=120)
 
 
 def _frame(rng) -> tuple[MotionFrame, np.ndarray]:
