@@ -10,7 +10,7 @@ with Status Return Level, status packets with the hardware-alert bit, and error 
 CRC, unknown instructions, access (EEPROM with torque on, read-only registers) and data range
 (goal writes while the Bus Watchdog has tripped) / data limit (goals outside the position limits).
 
-Each servo has the X-series register file (``retarget_robot.dynamixel_table``) and simple
+Each servo has the X-series register file (``speechact.protocols.dynamixel``) and simple
 dynamics: with torque on, the present position moves toward the goal under Profile Velocity
 (0 = the model's no-load speed) and Profile Acceleration (0 = unlimited), inside Min/Max Position
 Limit. The Bus Watchdog stops a servo and sets the register to -1 when no instruction packet
@@ -38,8 +38,7 @@ from pathlib import Path
 
 from dynamixel_sdk.protocol2_packet_handler import Protocol2PacketHandler
 
-from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
-from speechact.retarget_robot.dynamixel_table import (
+from speechact.protocols.dynamixel import (
     BUS_WATCHDOG_UNIT_MS,
     PROFILE_ACCELERATION_UNIT_RPM2,
     PROFILE_VELOCITY_UNIT_RPM,
@@ -48,6 +47,7 @@ from speechact.retarget_robot.dynamixel_table import (
     TABLE_SIZE,
     Register,
 )
+from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
 from speechact.sim.faults import FaultSchedule
 from speechact.sim.pty_chain import PtyChain, chain_for_bus
 

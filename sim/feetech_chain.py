@@ -12,7 +12,7 @@ against the bytes the SDK itself sends.
 
 Served: PING, READ, WRITE, SYNC READ (0x82), SYNC WRITE (0x83), broadcast writes, Response
 Status Level (0 = replies to PING and READ only). Each servo has the register file of its series
-(``retarget_robot.feetech_table``, 16-bit values in that series' byte order, sign-magnitude
+(``speechact.protocols.feetech``, 16-bit values in that series' byte order, sign-magnitude
 where the table says so) and simple dynamics: with torque on, the present position moves toward
 the goal under Goal Speed (steps/s, 0 = the model's no-load speed) and Acceleration (100
 steps/s^2, 0 = unlimited), inside Min/Max Angle Limit; a goal past the limits is clamped to them
@@ -36,14 +36,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
-from speechact.retarget_robot.feetech_table import (
+from speechact.protocols.feetech import (
     ACCELERATION_UNIT_STEPS_S2,
     SERIES,
     Series,
     decode_sign_magnitude,
     encode_sign_magnitude,
 )
+from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
 from speechact.sim.faults import FaultSchedule
 from speechact.sim.pty_chain import PtyChain, chain_for_bus
 

@@ -6,7 +6,7 @@ Each motor behaves like mini-cheetah-style firmware (T-Motor / CubeMars AK, Dami
 - special frames to the motor's id: ``FF..FC`` enter MIT mode (enable), ``FD`` exit (disable),
   ``FE`` set the present position as zero, ``FB`` clear a latched error (Damiao); each is
   answered with a state reply;
-- an 8-byte command (p16 v12 kp12 kd12 t12, decoded with ``retarget_robot.actuators``, the same
+- an 8-byte command (p16 v12 kp12 kd12 t12, decoded with ``speechact.protocols.mit``, the same
   codec as the host) sets the spring-damper ``t = kp (p_des - p) + kd (v_des - v) + t_ff``,
   clipped to the model's torque range, acting on a link of inertia ``inertia_kg_m2`` with
   viscous damping; every command is answered with position, velocity and torque (AK: 6 bytes on
@@ -47,16 +47,15 @@ from dataclasses import dataclass, field
 
 import can
 
-from speechact.retarget_robot.actuators import (
+from speechact.protocols.mit import (
     MIT_CLEAR,
     MIT_ENTER,
     MIT_EXIT,
-    MIT_MODELS,
     MIT_ZERO,
-    MitModel,
     pack_mit_reply,
     unpack_mit_command,
 )
+from speechact.retarget_robot.actuators import MIT_MODELS, MitModel
 from speechact.sim.base import UNIT_FAULTS, SimBank
 from speechact.sim.faults import FaultSchedule
 

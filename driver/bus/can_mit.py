@@ -2,7 +2,7 @@
 
 Any python-can interface works (``socketcan``, ``slcan``, ``pcan``, ``virtual``...). One
 control round = one 8-byte MIT command per motor (``p16 v12 kp12 kd12 t12`` in the model's
-ranges, ``retarget_robot.actuators``), then the replies are collected for up to
+ranges, ``speechact.protocols.mit``), then the replies are collected for up to
 ``reply_timeout_ms``. Commands carry the position target with the joint's ``kp`` / ``kd`` and
 zero velocity and feed-forward torque; with torque off the gains are zero (the motor is
 passive) or the motor is disabled (``FF..FD``).
@@ -39,17 +39,17 @@ from speechact.driver.bus.base import (
 )
 from speechact.driver.bus.servo_bus import ServoBus, ServoRecord, ServoState
 from speechact.model.errors import InputError
-from speechact.retarget_robot.actuators import (
+from speechact.protocols.mit import (
     DAMIAO_STATES,
     MIT_CLEAR,
     MIT_ENTER,
     MIT_EXIT,
-    MIT_MODELS,
     MIT_REPLY_FORMATS,
     MIT_ZERO,
     pack_mit_command,
     unpack_mit_reply,
 )
+from speechact.retarget_robot.actuators import MIT_MODELS
 from speechact.retarget_robot.description import BusConfig, JointConfig
 
 TORQUE_OFF_ROUNDS = 3  # exit-MIT-mode rounds at shutdown

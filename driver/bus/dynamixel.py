@@ -53,9 +53,7 @@ from speechact.driver.bus.base import (
 from speechact.driver.bus.serial_bus import SdkResult, SerialServo, SerialServoBus
 from speechact.driver.bus.serial_port import IO_ERRORS, LatencyTimer, close_port, open_port
 from speechact.driver.bus.servo_bus import ServoState
-from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
-from speechact.retarget_robot.description import BusConfig, JointConfig
-from speechact.retarget_robot.dynamixel_table import (
+from speechact.protocols.dynamixel import (
     BUS_WATCHDOG_UNIT_MS,
     BY_NAME,
     STATUS_ALERT,
@@ -64,6 +62,8 @@ from speechact.retarget_robot.dynamixel_table import (
     rad_s2_to_profile_acceleration,
     rad_s_to_profile_velocity,
 )
+from speechact.retarget_robot.actuators import DYNAMIXEL_MODELS, DynamixelModel
+from speechact.retarget_robot.description import BusConfig, JointConfig
 
 ADDR = {name: r.address for name, r in BY_NAME.items()}
 POSITION_MODE = 3

@@ -48,9 +48,7 @@ from speechact.driver.bus.base import (
 from speechact.driver.bus.serial_bus import SdkResult, SerialServo, SerialServoBus
 from speechact.driver.bus.serial_port import IO_ERRORS, LatencyTimer, close_port, open_port
 from speechact.driver.bus.servo_bus import ServoState
-from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
-from speechact.retarget_robot.description import BusConfig, JointConfig
-from speechact.retarget_robot.feetech_table import (
+from speechact.protocols.feetech import (
     SERIES,
     decode_sign_magnitude,
     encode_sign_magnitude,
@@ -58,6 +56,8 @@ from speechact.retarget_robot.feetech_table import (
     rad_s_to_goal_speed,
     status_names,
 )
+from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
+from speechact.retarget_robot.description import BusConfig, JointConfig
 
 PROFILE_MARGIN = 1.25  # the servo's own speed / acceleration limits sit above the filter's
 POSITION_MODE = 0

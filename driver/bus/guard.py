@@ -104,7 +104,7 @@ def _dynamixel_torque_off(t: dict) -> tuple[int, list[int]]:
     """Broadcast + per-id Torque Enable = 0; returns (rounds sent, ids that confirmed)."""
     import dynamixel_sdk
 
-    from speechact.retarget_robot.dynamixel_table import BY_NAME
+    from speechact.protocols.dynamixel import BY_NAME
 
     return _serial_torque_off(
         t, dynamixel_sdk, 2.0, BY_NAME["torque_enable"].address, lambda error: not error & 0x7F
@@ -115,7 +115,7 @@ def _feetech_torque_off(t: dict) -> tuple[int, list[int]]:
     """The same on scservo_sdk (a status packet with error bits still confirms: torque is off)."""
     import scservo_sdk
 
-    from speechact.retarget_robot.feetech_table import SERIES
+    from speechact.protocols.feetech import SERIES
 
     series = SERIES[t.get("series") or "sts"]
     addr = series.by_name["torque_enable"].address
@@ -161,7 +161,7 @@ def _can_torque_off(t: dict) -> tuple[int, list[int]]:
     """The exit-MIT-mode frame to every motor; returns (rounds sent, ids that replied)."""
     import can
 
-    from speechact.retarget_robot.actuators import MIT_EXIT
+    from speechact.protocols.mit import MIT_EXIT
 
     deadline = time.monotonic() + OPEN_RETRY_S
     while True:

@@ -7,8 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from speechact.model.errors import InputError
-from speechact.retarget_robot.dynamixel_table import BAUD_RATES
-from speechact.retarget_robot.feetech_table import BAUD_RATES as FEETECH_BAUD_RATES
+from speechact.protocols.dynamixel import BAUD_RATES
+from speechact.protocols.feetech import BAUD_RATES as FEETECH_BAUD_RATES
 
 SPEC_HELP = "mock | dynamixel:PORT[@BAUD] | feetech:PORT[@BAUD] | can:INTERFACE:CHANNEL"
 SERIAL_BAUDS = {"dynamixel": sorted(BAUD_RATES.values()), "feetech": list(FEETECH_BAUD_RATES)}

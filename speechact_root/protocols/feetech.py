@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from speechact.retarget_robot.dynamixel_table import Register
+from speechact.protocols.dynamixel import Register
 
 _STS_REGISTERS: tuple[Register, ...] = (
     Register("firmware_major", 0, 1, "R", True, 3),

@@ -13,6 +13,12 @@ from hypothesis import strategies as st
 from speechact.driver.bus.base import BusDisconnected, BusError, CorruptReply, ServoError
 from speechact.driver.bus.feetech import PROFILE_MARGIN, FeetechBus, scan
 from speechact.model.errors import InputError
+from speechact.protocols.feetech import (
+    decode_sign_magnitude,
+    encode_sign_magnitude,
+    rad_s2_to_acceleration,
+    rad_s_to_goal_speed,
+)
 from speechact.retarget_robot.actuators import FEETECH_MODELS
 from speechact.retarget_robot.description import (
     BusConfig,
@@ -20,12 +26,6 @@ from speechact.retarget_robot.description import (
     Robot,
     example_robot_path,
     load_robot,
-)
-from speechact.retarget_robot.feetech_table import (
-    decode_sign_magnitude,
-    encode_sign_magnitude,
-    rad_s2_to_acceleration,
-    rad_s_to_goal_speed,
 )
 from speechact.sim.feetech_chain import FeetechChain, chain_for_robot
 from tests.driver.test_bus_dynamixel import _tick_until

@@ -15,7 +15,7 @@ from can.interfaces.udp_multicast.utils import pack_message
 
 from speechact.driver.commands.mock_bus import DEFAULT_CAN_GROUP, check_can_group
 from speechact.model.errors import InputError
-from speechact.retarget_robot.actuators import MIT_ENTER
+from speechact.protocols.mit import MIT_ENTER
 from speechact.sim.mit_motors import IPV6_MULTICAST_ALL, MitMotorBank, is_interface_local
 
 MOTOR = 0x55

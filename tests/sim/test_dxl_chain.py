@@ -7,7 +7,7 @@ import time
 import pytest
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, PacketHandler, PortHandler
 
-from speechact.retarget_robot.dynamixel_table import BY_NAME
+from speechact.protocols.dynamixel import BY_NAME
 from speechact.sim.dxl_chain import DxlChain, build_packet, crc16
 
 A = {n: r.address for n, r in BY_NAME.items()}
