@@ -16,7 +16,9 @@ angles (``kinematics.Chain``: shoulder -> elbow, elbow -> wrist links), both arm
 limit ("reachable"); ``at_limit``: the share of arm-frames with a joint at a limit.
 
 Cost: wall time of one ``Retargeter`` call (the whole robot, both arms) per frame, ms
-{mean, p50, p99}, for the direction mapping and for IK, and the IK's iterations per arm-frame.
+{mean, p50, p99}, for the direction mapping and for IK (each frame's least over ``--repeats``
+runs of the take, which also checks that every run gives the same angles), and the IK's
+iterations per arm-frame.
 ``--ikpy N`` also solves the first N frames' arms with ``ikpy`` (if installed: it is not a
 dependency) on the same URDF chains: wrist position h* and forearm axis as its target (ikpy takes
 one end-effector frame: position plus one axis), from the previous frame's answer, and reports
@@ -134,15 +136,24 @@ def unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def timed_retarget(rt: Retargeter, poses: np.ndarray, ik_iterations: list | None = None):
+def timed_retarget(rt: Retargeter, poses: np.ndarray, repeats: int, ik_iterations: list | None = None):
+    """Angles (T, n) and the wall time of each frame's call (s): the least of ``repeats`` runs
+    of the whole take (reset between them: the same work each time), so that other processes
+    on a shared machine count less."""
     out = np.empty((len(poses), len(rt.joint_names)))
-    cost = np.empty(len(poses))
-    for i, p in enumerate(poses):
-        t0 = time.perf_counter()
-        out[i] = rt(p)
-        cost[i] = time.perf_counter() - t0
-        if ik_iterations is not None:
-            ik_iterations.extend(r.iterations for r in rt.ik_results.values())
+    cost = np.full(len(poses), np.inf)
+    for rep in range(repeats):
+        rt.reset()
+        for i, p in enumerate(poses):
+            t0 = time.perf_counter()
+            q = rt(p)
+            cost[i] = min(cost[i], time.perf_counter() - t0)
+            if rep == 0:
+                out[i] = q
+                if ik_iterations is not None:
+                    ik_iterations.extend(r.iterations for r in rt.ik_results.values())
+            elif not np.array_equal(q, out[i], equal_nan=True):
+                raise SystemExit(f"frame {i}: run {rep + 1} gave other angles than run 1 (not deterministic)")
     return out, cost
 
 
@@ -253,11 +264,11 @@ def run_take(robot, plain, poses: np.ndarray, args) -> dict:
     specs = robot.ik
     rt_dir, rt_ik = Retargeter(plain), Retargeter(robot)
     human = human_segments(rt_ik, poses, [s.arm for s in specs])
-    q_dir, cost_dir = timed_retarget(rt_dir, poses)
+    q_dir, cost_dir = timed_retarget(rt_dir, poses, args.repeats)
     lo = np.array([j.min_rad for j in plain.joints])
     hi = np.array([j.max_rad for j in plain.joints])
     iterations: list[int] = []
-    q_ik, cost_ik = timed_retarget(rt_ik, poses, iterations)
+    q_ik, cost_ik = timed_retarget(rt_ik, poses, args.repeats, iterations)
     row = {
         "robot": robot.name,
         "frames": len(poses),
@@ -320,6 +331,7 @@ def main(argv=None) -> int:
         action="store_true",
         help="also the commanded angles after the safety filter (example robot)",
     )
+    p.add_argument("--repeats", type=int, default=3, help="runs per take for the cost (least per frame)")
     p.add_argument("--variant", choices=("roll-first",), default=None, help="a variant of the example robot")
     args = p.parse_args(argv)
     import tempfile

@@ -21,7 +21,9 @@ follows the nearest solution and does not flip between frames; the damping holds
 the targets do not determine (shoulder yaw with a straight elbow) where it was. Only when that
 answer leaves a large residual (cost above ``RESEED_COST``: more than ~3 deg off) is a second
 solve started from the middle of the joint ranges, and its answer taken only if it is much
-better (cost below ``RESEED_GAIN`` times): a far first frame, or an arm caught against a limit
+better (cost below ``RESEED_GAIN`` times; after a try that was not, the next waits
+``RESEED_WAIT_FRAMES``, so that an arm held at a limit does not pay two solves a frame): a far
+first frame, or an arm caught against a limit
 in a basin that no longer holds the human's pose (from a cold start, a fifth of far targets
 end in such a basin; the middle seed reaches them all). Deterministic: the same targets from
 the same state give the same angles, so offline and streaming agree.
@@ -47,6 +49,7 @@ DAMPING_START = 0.01  # lambda at the start of each frame's solve (residuals are
 DAMPING_MIN, DAMPING_MAX = 1e-4, 10.0
 RESEED_COST = float(np.deg2rad(3.0)) ** 2  # a residual this large tries the middle seed as well
 RESEED_GAIN = 0.25  # ... and takes its answer when its cost is below this fraction
+RESEED_WAIT_FRAMES = 6  # after a middle seed that did not help, frames before the next try
 
 
 @dataclass(frozen=True)
@@ -133,6 +136,7 @@ class ArmIk:
         wt = self.weights
         self._w = np.repeat([wt.upper_arm, wt.forearm, wt.hand], 3)
         self._q = self.q_neutral.copy()
+        self._reseed_wait = 0
         # the middle of each joint's range (the neutral where a range is unbounded)
         mid = (self.lower + self.upper) / 2
         self.q_seed = np.where(np.isfinite(mid), mid, self.q_neutral)
@@ -140,6 +144,7 @@ class ArmIk:
     def reset(self) -> None:
         """Forget the previous frame: the next solve starts from the neutral pose."""
         self._q = self.q_neutral.copy()
+        self._reseed_wait = 0
 
     @property
     def q(self) -> np.ndarray:
@@ -224,10 +229,14 @@ class ArmIk:
         """Solve from the previous frame's answer (and from the middle seed if that leaves a large
         residual, see the module docstring); keep the answer (NaN targets keep the old one)."""
         res = self.solve(u, f, self._q, q_other)
-        if res.cost > RESEED_COST:
+        if self._reseed_wait > 0:
+            self._reseed_wait -= 1
+        elif res.cost > RESEED_COST:
             alt = self.solve(u, f, self.q_seed, q_other)
             if alt.cost < RESEED_GAIN * res.cost:
                 res = alt
+            else:
+                self._reseed_wait = RESEED_WAIT_FRAMES
         if np.isfinite(res.q).all():
             self._q = res.q.copy()
         return res
