@@ -113,15 +113,16 @@ class ArmIk:
         self.upper = np.array(chain.upper if upper is None else upper, dtype=np.float64)
         if self.lower.shape != (chain.n,) or self.upper.shape != (chain.n,):
             raise InputError(f"IK chain {chain.base!r} -> {chain.tip!r}: limits need {chain.n} values")
-        if not (self.lower < self.upper).all():
-            bad = [n for n, lo, hi in zip(chain.joint_names, self.lower, self.upper) if not lo < hi]
+        self.variable = np.ones(chain.n, dtype=bool) if variable is None else np.asarray(variable, dtype=bool)
+        if self.variable.shape != (chain.n,) or not self.variable.any():
+            raise InputError(f"IK chain {chain.base!r} -> {chain.tip!r}: no joint to solve for")
+        empty = self.variable & ~(self.lower < self.upper)  # a joint not solved may be locked
+        if empty.any():
+            bad = [n for n, e in zip(chain.joint_names, empty) if e]
             raise InputError(f"IK chain: joints {bad} have an empty range of motion")
         q0 = np.zeros(chain.n) if q_neutral is None else np.asarray(q_neutral, dtype=np.float64)
         self.q_neutral = np.clip(q0, self.lower, self.upper)
         self.weights = weights or IkWeights()
-        self.variable = np.ones(chain.n, dtype=bool) if variable is None else np.asarray(variable, dtype=bool)
-        if self.variable.shape != (chain.n,) or not self.variable.any():
-            raise InputError(f"IK chain {chain.base!r} -> {chain.tip!r}: no joint to solve for")
         self.max_iterations = int(max_iterations)
         self.tolerance_rad = float(tolerance_rad)
         s, e, w = chain.points(self.q_neutral)
