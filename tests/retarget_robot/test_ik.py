@@ -380,3 +380,32 @@ def test_other_joints_on_the_chain_move_with_their_own_sources(tmp_path):
     q0[:, -1] = 0.0
     _, fr0 = segments(chain, q0)
     assert angle_deg(fr0, fh)[free].max() > 2.0
+
+
+def test_ik_angles_go_through_the_same_safety_filter(robot):
+    """The IK arms' targets stream through the robot's Supervisor like any joint: every command
+    within the joint limits and each tick's step within the velocity limit."""
+    from speechact.retarget_robot.safety import TRACK, JointLimits, Supervisor
+
+    poses = take_clip("2_scott_0_2_2_body.npz", 150)
+    rt = Retargeter(robot)
+    targets = np.array([rt(p) for p in poses])
+    lim = JointLimits.from_joints(robot.joints)
+    dt = robot.buses[0].period_s
+    sup = Supervisor(lim, robot.safety, dt)
+    sup.start(lim.neutral_rad, 0.0)
+    latency = 0.3
+    cmds, tracked, i, k = [lim.neutral_rad.copy()], 0, 0, 0
+    while k * dt < len(poses) / 30 + latency:
+        now = k * dt
+        while i < len(poses) and i / 30 <= now:
+            sup.push(i / 30, targets[i], now, i / 30 + latency)
+            i += 1
+        cmds.append(sup.tick(now))
+        tracked += sup.phase == TRACK
+        k += 1
+    cmds = np.array(cmds)
+    assert tracked > 300
+    assert np.all(cmds >= lim.min_rad) and np.all(cmds <= lim.max_rad)
+    steps = np.abs(np.diff(cmds, axis=0))
+    assert np.all(steps <= lim.max_velocity_rad_s * dt * (1 + 1e-9) + 1e-12)
