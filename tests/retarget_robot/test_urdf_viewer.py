@@ -113,3 +113,104 @@ def test_yaml_only_robots_keep_their_links():
     robot = load_robot(example_robot_path("dxl_upper_body"))
     chain = robot_links(robot)
     assert "urdf" not in chain and chain["links"][0]["name"] == "base"
+
+
+class _UrdfRobotSink:
+    """Stands in for a robot sink driving the URDF example: the left arm swings, the head pans."""
+
+    name = "urdf"
+
+    def __init__(self):
+        import time
+
+        self.robot = load_robot(example_robot_path("urdf_upper_body"))
+        self._clock = time.monotonic
+        self.t0 = self._clock()
+
+    def last_command_rad(self):
+        t = self._clock() - self.t0
+        cmd = self.robot.neutral_rad
+        cmd.update(l_shoulder_pitch=1.2 + 1.0 * np.sin(2.0 * t), l_elbow=1.2, neck_pan=0.6 * np.sin(t))
+        return cmd
+
+
+def test_urdf_robot_in_headless_chromium():
+    """The page draws the URDF robot's links (no page errors) and moves them with the commands."""
+    import threading
+
+    from tests.driver.test_viewer_browser import (
+        CHROMIUM,
+        CHROMIUM_ARGS,
+        SHOTS_DIR,
+        TIMEOUT_MS,
+        TOKEN,
+        _in,
+        _masks,
+    )
+
+    if not CHROMIUM.exists():
+        pytest.skip("needs Debian's chromium at /usr/bin/chromium")
+    from playwright.sync_api import sync_playwright
+
+    from speechact.driver.sinks.avatar import VIEWER_DIR
+    from speechact.driver.sinks.ws import WebSocketSink
+    from speechact.driver.sources import MotionFileSource
+    from tests.conftest import TAKE1
+
+    fake = _UrdfRobotSink()
+    sink = WebSocketSink(
+        "127.0.0.1", 0, name="viewer", static_dir=VIEWER_DIR, robot_sinks=[fake], token=TOKEN
+    )
+    sink.announce = None
+    sink.open()
+    frames = [b[0] for b in MotionFileSource(TAKE1.with_suffix(".npz"), realtime=False).frames()]
+    stop = threading.Event()
+
+    def engine():
+        i = 0
+        while not stop.wait(1 / 30):
+            sink.write(frames[i % len(frames)])
+            i += 1
+
+    t = threading.Thread(target=engine, name="test-engine")
+    t.start()
+    try:
+        assert sink._hello_base["robot_links"]["urdf"] == robot_links(fake.robot)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, timeout=TIMEOUT_MS
+            )
+            try:
+                page = browser.new_page(viewport={"width": 1200, "height": 900})
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+                page.goto(sink.http_url + "?aa=0&token=" + TOKEN, timeout=TIMEOUT_MS)
+                page.wait_for_function(
+                    "window.speechact && window.speechact.rendered >= 2", timeout=TIMEOUT_MS
+                )
+                view = page.locator("#view")
+                first = view.screenshot(timeout=TIMEOUT_MS)
+                rect = page.evaluate("speechact.robotRect('urdf')")
+                n1 = page.evaluate("speechact.rendered")
+                page.wait_for_function(f"speechact.rendered > {n1 + 20}", timeout=TIMEOUT_MS)
+                page.wait_for_timeout(700)  # the arm swings at 2 rad/s: it has moved
+                second = view.screenshot(timeout=TIMEOUT_MS)
+                error = page.evaluate("speechact.error")
+                if SHOTS_DIR:
+                    from pathlib import Path
+
+                    Path(SHOTS_DIR, "viewer-urdf-1.png").write_bytes(first)
+                    Path(SHOTS_DIR, "viewer-urdf-2.png").write_bytes(second)
+            finally:
+                browser.close()
+    finally:
+        stop.set()
+        t.join(5)
+        sink.close()
+    assert errors == [] and error is None, errors
+    assert rect is not None and rect["x1"] > rect["x0"] and rect["y1"] > rect["y0"], rect
+    _, steel1 = _masks(first)
+    _, steel2 = _masks(second)
+    assert _in(steel1, rect).sum() > 300 and _in(steel2, rect).sum() > 300, "the robot is not drawn"
+    assert np.logical_xor(steel1, steel2).sum() > 100, "the robot did not move"
