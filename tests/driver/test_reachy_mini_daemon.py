@@ -37,6 +37,9 @@ LO = np.array([a.min_rad for a in rm.LIMITS])
 HI = np.array([a.max_rad for a in rm.LIMITS])
 VMAX = np.array([a.max_velocity_rad_s for a in rm.LIMITS])
 NEUTRAL = rm.neutral()
+# The daemon sends anonymous telemetry by default (reachy_mini/daemon/telemetry.py): not from tests.
+NO_TELEMETRY = {"REACHY_MINI_TELEMETRY": "0", "DO_NOT_TRACK": "1", "HF_HUB_DISABLE_TELEMETRY": "1"}
+ENV = dict(os.environ, **NO_TELEMETRY)  # for the SDK clients
 DAEMON_START_S = 60.0  # a loaded 2-core host: imports (gi, GStreamer, onnxruntime) take seconds
 
 # Loads this tree's speechact packages (setup.py's folder map) in the other Python.
@@ -134,7 +137,7 @@ class Daemon:
     def __init__(self, tmp: Path) -> None:
         self.port = _free_port()
         self.log = tmp / "daemon.log"
-        env = dict(os.environ, HOME=str(tmp))
+        env = dict(os.environ, HOME=str(tmp), **NO_TELEMETRY)
         cmd = [
             PY,
             "-m",
@@ -263,7 +266,7 @@ def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(d
     obs = Observer(daemon.port)
     obs.start()
     r = subprocess.run(
-        _stream(daemon.port, tmp_path, "--duration", "4"), capture_output=True, text=True, timeout=90
+        _stream(daemon.port, tmp_path, "--duration", "4"), capture_output=True, text=True, timeout=90, env=ENV
     )
     t, q = obs.finish()
     assert r.returncode == 0, r.stderr[-3000:]
@@ -286,7 +289,7 @@ def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(d
 
 def test_ctrl_c_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path):
     p = subprocess.Popen(
-        _stream(daemon.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        _stream(daemon.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
     )
     obs = Observer(daemon.port)
     obs.start()
@@ -315,7 +318,7 @@ def test_daemon_gone_mid_stream_stops_the_stream_with_a_message(tmp_path):
     d = Daemon(tmp_path)
     try:
         p = subprocess.Popen(
-            _stream(d.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            _stream(d.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
         )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and p.poll() is None:
@@ -340,7 +343,7 @@ def test_daemon_gone_mid_stream_stops_the_stream_with_a_message(tmp_path):
 
 def test_watchdog_eases_to_neutral_with_motors_on_when_frames_stop(daemon):
     cmd = [PY, "-c", WATCHDOG, str(ROOT), str(daemon.port), str(TAKE)]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     try:
         assert p.stdout.readline().strip() == "PAUSE", p.stderr.read()[-3000:]
         moving = daemon.present()
