@@ -38,9 +38,20 @@ not loaded (missing mesh files are fine)::
 
     urdf: urdf/upper_body.urdf
 
+Optional ``ik:`` section (``retarget_robot.ik``; needs ``urdf:``): arms whose direction-source
+joints are solved by inverse kinematics on the URDF chain instead of the direction mapping
+(optional per arm: ``base:`` the torso link, default the URDF root; ``weights: {upper_arm: 1,
+forearm: 1, hand: 0.5}``). IK joints keep sign 1, scale 1, offset_rad 0::
+
+    ik:
+      left:  {shoulder: l_shoulder_link, elbow: l_forearm_link, wrist: l_hand_link}
+      right: {shoulder: r_shoulder_link, elbow: r_forearm_link, wrist: r_hand_link}
+
 Optional ``collision:`` section (``retarget_robot.collision``; every key optional and checked,
 lengths in metres, defaults from the SMPL-X rest skeleton): the self-collision guard's capsules
-and margin. The neutral pose must keep every checked pair ``margin_m`` apart (else an error)::
+and margin (with a URDF the capsules come from its ``<collision>`` shapes and only ``enabled``,
+``margin_m`` and ``ignore`` apply). The neutral pose must keep every checked pair ``margin_m``
+apart (else an error)::
 
     collision:
       enabled: true            # false: no self-collision guard

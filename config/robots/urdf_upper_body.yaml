@@ -61,3 +61,9 @@ joints:
   - {name: r_elbow,          id: 24, model: XL430-W250, max_rad: 2.2, neutral_rad: 0.2,
      max_velocity_rad_s: 5.0, max_acceleration_rad_s2: 60.0,
      source: {direction: elbow, arm: right}}
+
+# Retarget the arms by inverse kinematics on the URDF instead (retarget_robot.ik; as in
+# urdf_upper_body_ik.yaml):
+# ik:
+#   left:  {shoulder: l_shoulder_link, elbow: l_forearm_link, wrist: l_hand_link}
+#   right: {shoulder: r_shoulder_link, elbow: r_forearm_link, wrist: r_hand_link}

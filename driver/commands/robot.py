@@ -125,7 +125,11 @@ def check_robot(robot, poses: np.ndarray, frame: int | None = None) -> dict:
         frame = int(np.argmax(far))
     elif not 0 <= frame < len(q):
         raise InputError(f"--frame {frame}: the motion has frames 0..{len(q) - 1}")
-    ik_arm = {name: spec.arm for spec in getattr(robot, "ik", ()) or () for name in spec.joints}
+    ik_arm = {
+        name: f"ik ({spec.arm} arm: {spec.base} -> {spec.wrist})"
+        for spec in getattr(robot, "ik", ()) or ()
+        for name in spec.joints
+    }
     joints = []
     for k, j in enumerate(robot.joints):
         origin = robot.limit_origin.get(j.name, {"min_rad": "yaml", "max_rad": "yaml"})
@@ -143,7 +147,7 @@ def check_robot(robot, poses: np.ndarray, frame: int | None = None) -> dict:
             "bus": j.bus,
             "id": j.id,
             "model": j.model.name,
-            "source": f"ik {ik_arm[j.name]} arm (URDF chain)" if j.name in ik_arm else _source_text(j.source),
+            "source": ik_arm[j.name] if j.name in ik_arm else _source_text(j.source),
             "min_rad": j.min_rad,
             "max_rad": j.max_rad,
             "min_from": origin["min_rad"],
@@ -234,7 +238,7 @@ def _table(report: dict, motion_name: str) -> str:
         "(retargeted, before the safety filter)"
     )
     head = (
-        f"{'joint':<18} {'bus:id':<8} {'model':<11} {'source':<30} {'min rad':>13} {'max rad':>13} "
+        f"{'joint':<18} {'bus:id':<8} {'model':<11} {'source':<40} {'min rad':>13} {'max rad':>13} "
         f"{'neutral':>7} {'v/s':>5} {'a/s2':>5} {'test rad':>9}  {'clipped':<12} {'out of limits':>13}"
     )
     out.append(head)
@@ -250,7 +254,7 @@ def _table(report: dict, motion_name: str) -> str:
             " !" if r["outside_fraction"] > CLIP_WARN_FRACTION else ""
         )
         out.append(
-            f"{r['name']:<18} {r['bus'] + ':' + str(r['id']):<8} {r['model']:<11} {r['source'][:30]:<30} "
+            f"{r['name']:<18} {r['bus'] + ':' + str(r['id']):<8} {r['model']:<11} {r['source'][:40]:<40} "
             f"{r['min_rad']:+7.3f} {r['min_from']:<5} {r['max_rad']:+7.3f} {r['max_from']:<5} "
             f"{r['neutral_rad']:+7.3f} {r['max_velocity_rad_s']:5.1f} {r['max_acceleration_rad_s2']:5.0f} "
             f"{test:>9}  {clip:<12} {frac:>13}"
