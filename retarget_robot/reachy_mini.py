@@ -35,10 +35,10 @@ Mapping (``ReachyMiniMapper``), per frame, deterministic, no state:
 - Head translation = the spine's lean: the tip of a ``LEAN_ARM_CM`` spine turned by the spine's
   rotation, minus its rest position (leaning forward moves the head forward and a little down).
 - Antennas: how much the person is speaking. Level s = the frame's ``speech_prob`` (the voice
-  activity detector), else its ``mouth_open`` (the face stage), else 0; both antennas turn
-  outward from their neutral by ``ANTENNA_SPREAD_RAD * s`` (right more negative, left more
-  positive, the sense of the SDK's own neutral offset): they rise while the person talks and
-  settle in silence. The safety filter smooths the syllable rate of ``mouth_open``.
+  activity detector), else its ``mouth_open`` (the face stage), else 0; both antennas tilt
+  further from vertical by ``ANTENNA_SPREAD_RAD * s`` (right more negative, left more positive:
+  the sense of the SDK's own neutral offset): they spread while the person talks and come back
+  in silence. The safety filter smooths the syllable rate of ``mouth_open``.
 
 Non-finite inputs give NaN for the axes that depend on them (the filter holds those).
 
