@@ -287,7 +287,8 @@ def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(d
     assert stats["close_errors"] == []
 
 
-def test_ctrl_c_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path, sig):
     p = subprocess.Popen(
         _stream(daemon.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
     )
@@ -301,14 +302,14 @@ def test_ctrl_c_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path):
                 break
             time.sleep(0.1)
         assert p.poll() is None, p.communicate()[1][-3000:]
-        p.send_signal(signal.SIGINT)
+        p.send_signal(sig)
         _, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
     t, q = obs.finish()
-    assert p.returncode == 128 + signal.SIGINT, err[-3000:]
+    assert p.returncode == 128 + sig, err[-3000:]
     _check_targets(t, q)
     _at_neutral(daemon)
     assert daemon.motors() == "disabled"
