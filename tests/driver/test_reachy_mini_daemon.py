@@ -288,7 +288,7 @@ def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(d
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
-def test_ctrl_c_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path, sig):
+def test_ctrl_c_or_sigterm_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path, sig):
     p = subprocess.Popen(
         _stream(daemon.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
     )
