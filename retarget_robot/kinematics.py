@@ -106,6 +106,9 @@ class Chain:
         self._axis = np.array([j.axis for j in moving]).reshape(n, 3)
         self._k = np.array([_skew(a) for a in self._axis]).reshape(n, 3, 3)
         self._k2 = self._k @ self._k
+        # origin rotation times the joint's rotation, Rodrigues expanded: O + sin O K + (1 - cos) O K^2
+        self._ok = self._origin_r @ self._k
+        self._ok2 = self._origin_r @ self._k2
         self._prismatic = np.array([j.kind == "prismatic" for j in moving], dtype=bool)
         self._link_step = np.array([where[name][0] for name in self.links], dtype=int)
         self._link_p = np.array([where[name][1][:3, 3] for name in self.links]).reshape(-1, 3)
@@ -131,12 +134,12 @@ class Chain:
         r, p = _EYE3, np.zeros(3)
         for k in range(self.n):
             p = p + r @ self._origin_p[k]
-            r = r @ self._origin_r[k]
             if self._prismatic[k]:
+                r = r @ self._origin_r[k]
                 p = p + (r @ self._axis[k]) * q[..., k, None]
             else:
                 s, c = sin[..., k, None, None], cos[..., k, None, None]
-                r = r @ (_EYE3 + s * self._k[k] + (1.0 - c) * self._k2[k])
+                r = r @ (self._origin_r[k] + s * self._ok[k] + (1.0 - c) * self._ok2[k])
             rs[..., k, :, :] = r
             ps[..., k, :] = p
         return rs, ps
