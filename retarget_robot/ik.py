@@ -229,6 +229,8 @@ class ArmIk:
     def __call__(self, u: np.ndarray, f: np.ndarray, q_other: np.ndarray | None = None) -> IkResult:
         """Solve from the previous frame's answer (and from the middle seed if that leaves a large
         residual, see the module docstring); keep the answer (NaN targets keep the old one)."""
+        if q_other is None:  # the joints not solved keep their last values, from either start
+            q_other = self._q
         res = self.solve(u, f, self._q, q_other)
         if self._reseed_wait > 0:
             self._reseed_wait -= 1
