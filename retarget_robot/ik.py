@@ -27,6 +27,12 @@ first frame, or an arm caught against a limit
 in a basin that no longer holds the human's pose (from a cold start, a fifth of far targets
 end in such a basin; the middle seed reaches them all). Deterministic: the same targets from
 the same state give the same angles, so offline and streaming agree.
+
+Why our own solver rather than ``ikpy``: measured by ``benchmarks/ik_fidelity.py --ikpy`` on the
+same chains and frames, ikpy takes 2-4 ms per arm and frame (scipy's least squares with
+numerical derivatives) against ~0.45 ms here, and its objective is one end-effector frame (a
+position and one axis), so it cannot share an unreachable pose's error between the upper arm
+and the forearm.
 """
 
 from __future__ import annotations
