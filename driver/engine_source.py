@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from speechact.driver.commands.options import hold_from_args
 from speechact.model.features import SAMPLE_RATE_HZ
 from speechact.model.frame import MotionFrame
 from speechact.model.runtime import MotionEngine, TimeSeries, open_runner
@@ -151,6 +152,7 @@ def engine_source_from_args(args) -> EngineSource:
         top_k=getattr(args, "top_k", None),
         seed=args.seed,
         expressiveness=getattr(args, "expressiveness", 1.0),
+        hold=hold_from_args(args, runner.meta),
     )
     audio = open_audio_source(
         args.audio, args.block_ms, realtime=not args.fast, stdin_format=getattr(args, "stdin_format", None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from speechact.driver.commands.options import add_hold_arguments, hold_from_args
 from speechact.model.errors import InputError
 
 DESCRIPTION = """\
@@ -87,6 +88,7 @@ def register(sub) -> None:
     ds.add_argument("--max-clips", type=int, metavar="N", help="score only the first N clips")
     ds.add_argument("--speaker", help="speaker name passed to the model")
     ds.add_argument("--temperature", type=float, default=0.0, help="sampling temperature (0 = argmax)")
+    add_hold_arguments(ds)
     ds.add_argument(
         "--no-idle",
         action="store_true",
@@ -201,6 +203,15 @@ def _run_clip(args, body, face):
     )
 
 
+def _hold(args, model_dir: Path):
+    """The code hold of ``--hold-bias``/``--hold-repeats`` on the model's own; None without them."""
+    if args.hold_bias is None and args.hold_repeats is None:
+        return None
+    from speechact.model.runtime import ModelMeta
+
+    return hold_from_args(args, ModelMeta.load(model_dir))
+
+
 def _reference(args, body):
     """The --real files as a RealReference (None without --real)."""
     from speechact.model import evaluate
@@ -226,6 +237,7 @@ def _run_generate(args, body, face):
         audio, parts = evaluate.room_noise_clip(audio, seed=args.seed)
     gt_d = load_motion_npz(Path(args.gt)) if args.gt else None
     betas = gt_d["betas"] if gt_d is not None else np.zeros(10)
+    hold = _hold(args, model)
     d = evaluate.runtime_generate(
         model,
         audio,
@@ -233,6 +245,7 @@ def _run_generate(args, body, face):
         seed=args.seed,
         temperature=args.temperature,
         idle=not args.no_idle,
+        hold=hold,
     )
     pred = evaluate.generated_motion(d, betas, f"the model in {model}")
     frames = pred.frames
@@ -256,6 +269,7 @@ def _run_generate(args, body, face):
         "idle": not args.no_idle,
         "seed": args.seed,
         "temperature": args.temperature,
+        "hold": None if hold is None else {"bias": hold.bias, "repeats": hold.repeats},
     }
     report, plot = evaluate.evaluate_clip(
         pred,
@@ -314,6 +328,7 @@ def run(args) -> int:
             progress=not args.quiet,
             reference=_reference(args, body),
             idle=not args.no_idle,
+            hold=_hold(args, Path(args.model)) if args.model else None,
         )
     elif mode == "generate":
         report, plot = _run_generate(args, body, face)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from speechact.driver.commands.options import add_expressiveness_argument
+from speechact.driver.commands.options import add_expressiveness_argument, add_hold_arguments, hold_from_args
 from speechact.model.errors import InputError
 
 # Audio block pushed into the engine per step. The motion does not depend on it (the engine's
@@ -57,6 +57,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     p.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    add_hold_arguments(p)
     add_expressiveness_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -86,6 +87,7 @@ def run(args) -> int:
             temperature=args.temperature,
             seed=args.seed,
             expressiveness=args.expressiveness,
+            hold=hold_from_args(args, runner.meta),
         )
         total_s = sf.info(str(args.audio)).duration
         frames = generate_to_file(audio, engine, out, total_s=total_s, progress=not args.quiet)

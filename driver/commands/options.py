@@ -1,4 +1,5 @@
-"""Command-line options shared by several commands (kept light: no model or runtime imports)."""
+"""Command-line options shared by several commands (kept light: no model or runtime imports at
+import time)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,31 @@ def add_expressiveness_argument(p) -> None:
     )
 
 
+def add_hold_arguments(p) -> None:
+    """``--hold-bias B`` / ``--hold-repeats N``: the code hold (defaults: the model's own)."""
+    p.add_argument(
+        "--hold-bias",
+        type=float,
+        metavar="B",
+        help="bias toward repeating the previous motion code, in log-probability (0 = off; the "
+        "bundled model uses 6): fewer code switches, smoother wrists; default: the model's",
+    )
+    p.add_argument(
+        "--hold-repeats",
+        type=int,
+        metavar="N",
+        help="the hold bias helps a code for at most N repeats in a row (default: the model's, "
+        "2 = at most 0.4 s held by the bias)",
+    )
+
+
+def hold_from_args(args, meta):
+    """The code hold for a command: the model's (``meta.hold``) with ``--hold-*`` applied."""
+    from speechact.model.runtime.decoding import hold_override
+
+    return hold_override(meta.hold, getattr(args, "hold_bias", None), getattr(args, "hold_repeats", None))
+
+
 def add_model_arguments(p) -> None:
     """The "model" option group of the commands that stream through the engine (stream, say)."""
     m = p.add_argument_group("model")
@@ -24,4 +50,5 @@ def add_model_arguments(p) -> None:
     m.add_argument("--temperature", type=float, default=0.0, help="0 = argmax decoding (default)")
     m.add_argument("--top-k", type=int, metavar="K", help="sample only among the K most likely codes")
     m.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    add_hold_arguments(m)
     add_expressiveness_argument(m)

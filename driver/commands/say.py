@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from speechact.driver import sync
-from speechact.driver.commands.options import add_model_arguments
+from speechact.driver.commands.options import add_model_arguments, hold_from_args
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
 
@@ -135,6 +135,7 @@ def build(args):
         top_k=args.top_k,
         seed=args.seed,
         expressiveness=args.expressiveness,
+        hold=hold_from_args(args, runner.meta),
     )
     if args.text is not None:
         speech = SpeechSource(tts, text=args.text, block_ms=args.block_ms, realtime=not args.fast)

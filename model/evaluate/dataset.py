@@ -66,6 +66,7 @@ def evaluate_dataset(
     progress: bool = True,
     reference: RealReference | None = None,
     idle: bool = True,
+    hold=None,
 ) -> tuple[dict, dict]:
     """Generate motion for every test clip and score it against the ground truth.
 
@@ -73,7 +74,7 @@ def evaluate_dataset(
     ``model_dir`` through :func:`runtime_generate` (clip ``i`` is generated with ``seed + i``).
     ``reference``: the real motion for the log-kinetic FID and the wrist-acceleration ratio
     (default: the test clips' ground truth). ``idle=False``: the model without the runtime's
-    idle stage (:func:`runtime_generate`).
+    idle stage (:func:`runtime_generate`). ``hold``: the code hold (None: the model's own).
     """
     from tqdm import tqdm
 
@@ -100,7 +101,13 @@ def evaluate_dataset(
 
         def generate(audio: np.ndarray, clip_seed: int) -> dict:
             return runtime_generate(
-                model_dir, audio, speaker=speaker, seed=clip_seed, temperature=temperature, idle=idle
+                model_dir,
+                audio,
+                speaker=speaker,
+                seed=clip_seed,
+                temperature=temperature,
+                idle=idle,
+                hold=hold,
             )
 
     gt_all = Motion(
@@ -196,6 +203,7 @@ def evaluate_dataset(
             "seed": seed,
             "temperature": temperature,
             "idle": idle,
+            "hold": None if hold is None else {"bias": hold.bias, "repeats": hold.repeats},
         },
         "clips": len(clips),
         "clip_s": clip_s,

@@ -45,16 +45,20 @@ def runtime_generate(
     seed: int,
     temperature: float,
     idle: bool = True,
+    hold=None,
 ) -> dict:
     """Generate motion for 16 kHz audio through the runtime. The call made is
 
     ``speechact.model.runtime.generate_offline(model_dir: Path, audio: np.ndarray float32 (N,)
     16 kHz mono, *, speaker: str | None, seed: int, temperature: float) -> dict`` with
     ``poses`` (T, 165), ``trans`` (T, 3), ``expressions`` (T, 100) at 30 fps; with
-    ``idle=False`` also ``idle=False``: the model's own motion, without the runtime's idle stage.
+    ``idle=False`` also ``idle=False``: the model's own motion, without the runtime's idle stage;
+    with ``hold`` (a ``CodeHold``) also ``hold=hold`` (None: the model's own code hold).
     """
     fn = _runtime_function("generate_offline", "speechact eval --model")
     extra = {} if idle else {"idle": False}
+    if hold is not None:
+        extra["hold"] = hold
     return fn(
         Path(model_dir),
         np.asarray(audio, dtype=np.float32),

@@ -23,7 +23,7 @@ One job per module, from the bottom up (every name is re-exported here, so
 from __future__ import annotations
 
 from speechact.model.runtime.baselines import decode_random_codes
-from speechact.model.runtime.decoding import rotary_cos_sin, sample_code
+from speechact.model.runtime.decoding import CodeHold, check_hold, hold_override, rotary_cos_sin, sample_code
 from speechact.model.runtime.engine import ANALYSIS_MODES, STAGES, MotionEngine, TimeSeries
 from speechact.model.runtime.generate import OFFLINE_PIECE_WINDOWS, generate_offline
 from speechact.model.runtime.metadata import (
@@ -76,6 +76,9 @@ __all__ = [
     "resolve_speaker",
     "rotary_cos_sin",
     "sample_code",
+    "CodeHold",
+    "check_hold",
+    "hold_override",
 ]
 
 

@@ -42,7 +42,7 @@ from speechact.model.features import (
 )
 from speechact.model.frame import MotionFrame
 from speechact.model.idle import LEVEL_FLOOR_DB, FrameLevelStream, check_expressiveness
-from speechact.model.runtime.decoding import _check_decoding, rotary_cos_sin, sample_code
+from speechact.model.runtime.decoding import CodeHold, _check_decoding, rotary_cos_sin, sample_code
 from speechact.model.runtime.metadata import resolve_speaker
 from speechact.model.runtime.runner import Runner, _zeros_state
 from speechact.model.runtime.stages import _open_shaper, _open_vad, padding_samples
@@ -119,6 +119,7 @@ class MotionEngine:
         idle=True,
         expressiveness: float = 1.0,
         analysis: str = "window",
+        hold: CodeHold | None = None,
     ) -> None:
         if analysis not in ANALYSIS_MODES:
             raise InputError(f"analysis must be one of {ANALYSIS_MODES}, got {analysis!r}")
@@ -128,6 +129,7 @@ class MotionEngine:
         self.speaker = resolve_speaker(meta, speaker)
         self.speaker_name = meta.speakers[self.speaker][1]
         self.temperature, self.top_k = _check_decoding(meta, temperature, top_k)
+        self.hold = meta.hold if hold is None else hold
         self.seed = int(seed)
         self._clock = clock
         self._timer = timer
@@ -171,6 +173,7 @@ class MotionEngine:
         self._ahead: list[np.ndarray] = []  # lookahead: feature windows not yet decoded (T1a)
         # sampling starts from a seeded random code (as the authors sample), argmax from BOS
         self._prev = self.meta.bos if self.temperature == 0 else int(self._rng.integers(self.meta.num_codes))
+        self._run = 0  # windows in a row that chose self._prev (0: no code yet)
         self._frames_out = 0
         self._finished = False
         self.codes = array("q")  # the decoded code of every window (compact for day-long streams)
@@ -303,7 +306,9 @@ class MotionEngine:
             self._window, audio = self._ahead.pop(0), self._ahead[-1]  # window n for the face
         cos, sin = rotary_cos_sin(self._windows, meta.head_dim, meta.rotary_base)
         logits, self._state = r.translator_step(audio, self.speaker, self._prev, self._state, cos, sin)
-        code = sample_code(logits, self.temperature, self.top_k, self._rng)
+        held = self.hold.apply(logits, self._prev, self._run)
+        code = sample_code(held, self.temperature, self.top_k, self._rng)
+        self._run = self._run + 1 if code == self._prev and self._run else 1
         t1 = self._timer()
         points, self._dec_cache = r.decode(np.array([code], np.int64), self._dec_cache)
         t2 = self._timer()
@@ -369,6 +374,8 @@ class MotionEngine:
             "samples": self._received,
             "speaker": self.speaker_name,
             "temperature": self.temperature,
+            "hold_bias": self.hold.bias,
+            "hold_repeats": self.hold.repeats,
             "seed": self.seed,
             "lookahead_ms": 1e3 * self.meta.lookahead_s,  # latency the model's lookahead adds
             "vad": self._vad is not None,

@@ -19,7 +19,7 @@ from speechact.model.face_live import face_arrays
 from speechact.model.features import SAMPLE_RATE_HZ, mfcc_frames, num_frames
 from speechact.model.idle import LEVEL_FLOOR_DB, frame_levels_db
 from speechact.model.runtime import metadata
-from speechact.model.runtime.decoding import _check_decoding, rotary_cos_sin, sample_code
+from speechact.model.runtime.decoding import CodeHold, _check_decoding, rotary_cos_sin, sample_code
 from speechact.model.runtime.metadata import METADATA_FILE, resolve_speaker
 from speechact.model.runtime.runner import Runner, _zeros_state, open_runner
 from speechact.model.runtime.stages import _open_shaper, _vad_lag, padding_samples
@@ -80,6 +80,7 @@ def generate_offline(
     vad=True,
     idle=True,
     expressiveness: float = 1.0,
+    hold: CodeHold | None = None,
 ) -> dict[str, np.ndarray]:
     """Motion for a whole clip: dict(poses (T, 165), trans (T, 3), expressions (T, 100)) float32,
     T = floor(len * 30 / 16000), plus ``codes`` (windows,) int64 and, with the VAD on,
@@ -90,12 +91,14 @@ def generate_offline(
     model: a runner, an exported model directory, a training run folder, or None (the bundled
     model). vad, idle, expressiveness: as ``MotionEngine``'s. Equal (to float rounding) to
     streaming the same samples through ``MotionEngine`` with the same speaker, seed,
-    temperature, top_k, vad, idle and expressiveness.
+    temperature, top_k, hold, vad, idle and expressiveness. hold: the code hold (None = the
+    model's own, ``ModelMeta.hold``).
     """
     runner = _runner_for(model, threads)
     meta = runner.meta
     spk = resolve_speaker(meta, speaker)
     temperature, top_k = _check_decoding(meta, temperature, top_k)
+    hold = meta.hold if hold is None else hold
     x = _check_samples(samples_16k)
     if vad is False and idle is not False:
         raise InputError("the idle needs the voice-activity detector: pass vad=True or idle=False")
@@ -121,6 +124,7 @@ def generate_offline(
     state, dec_cache, face_cache = _zeros_state(meta)
     codes = np.empty(windows, np.int64)
     prev = meta.bos if temperature == 0 else int(rng.integers(meta.num_codes))  # as MotionEngine.reset
+    run = 0  # windows in a row that chose prev (0: no code yet)
     steps = range(windows)
     bar = None
     if progress:
@@ -133,8 +137,9 @@ def generate_offline(
         cos, sin = rotary_cos_sin(i, meta.head_dim, meta.rotary_base)
         window = audio[(i + d) * w_m : (i + d + 1) * w_m]
         logits, state = runner.translator_step(window, spk, prev, state, cos, sin)
-        prev = sample_code(logits, temperature, top_k, rng)
-        codes[i] = prev
+        code = sample_code(hold.apply(logits, prev, run), temperature, top_k, rng)
+        run = run + 1 if code == prev and run else 1
+        codes[i] = prev = code
         if bar is not None:
             bar.update(1)
     if bar is not None:

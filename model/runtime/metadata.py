@@ -20,6 +20,7 @@ from speechact.model.body import layout
 from speechact.model.body.models import KEYPOINT_JOINTS
 from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig
+from speechact.model.runtime.decoding import CodeHold, check_hold
 
 EXPORT_FORMAT = "speechact-onnx"
 EXPORT_FORMAT_VERSION = 1
@@ -101,6 +102,8 @@ class ModelMeta:
     step's extra cache, and the translator state is the pair (retention state, encoder cache));
     ``lookahead_windows``: code n sees audio up to window n + d (d windows of added latency).
     All three are absent in metadata written before them: linear, 0, 0.
+    ``hold``: the model's default code hold (``decoding: {hold_bias, hold_repeats}`` in the file;
+    absent = no hold), which the engine and ``generate_offline`` use unless told otherwise.
     """
 
     format_version: int
@@ -124,6 +127,7 @@ class ModelMeta:
     audio_encoder: str = "linear"
     encoder_cache_size: int = 0
     lookahead_windows: int = 0
+    hold: CodeHold = CodeHold()
 
     @property
     def translator_inputs(self) -> tuple[str, ...]:
@@ -258,6 +262,16 @@ class ModelMeta:
             raise InputError(
                 f"{twhere}: key 'lookahead_windows' must be 0..{MAX_LOOKAHEAD_WINDOWS}, got {lookahead}"
             )
+        hold = CodeHold()
+        if "decoding" in d:
+            dwhere = f"{where}: key 'decoding'"
+            dd = _get(d, "decoding", dict, where)
+            unknown = sorted(set(dd) - {"hold_bias", "hold_repeats"})
+            if unknown:
+                raise InputError(f"{dwhere}: unknown key {unknown[0]!r} (expected hold_bias, hold_repeats)")
+            hold = check_hold(
+                _get(dd, "hold_bias", float, dwhere), _get(dd, "hold_repeats", int, dwhere), dwhere
+            )
         dec = _get(d, "decoder", dict, where)
         dec_cache = _get(dec, "cache_size", int, f"{where}: key 'decoder'")
         face = _get(d, "face", dict, where)
@@ -307,6 +321,7 @@ class ModelMeta:
             audio_encoder=encoder,
             encoder_cache_size=enc_cache,
             lookahead_windows=lookahead,
+            hold=hold,
         )
 
     @classmethod

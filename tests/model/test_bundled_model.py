@@ -22,8 +22,10 @@ UPPER = [layout.JOINT_INDEX[n] for n in ("Head", "L_Elbow", "R_Elbow", "L_Wrist"
 FROZEN_SPEED_M_S = 0.02  # upper-body joints moving slower than 2 cm/s on average: standing still
 FROZEN_MAX_S = 1.0  # longest stretch of speech the body may stand still through
 SPEECH_RMS = 0.02  # frame RMS above this (full scale 1.0) counts as speech
-WRIST_ACC_MAX_RATIO = 1.8  # the retrained model measures 1.48-1.58x the real takes' on unseen speech
-FID_LK_MAX = 17.0  # log-kinetic FID on unseen speech: 14.1-14.8 measured (real vs real: 5.5-10.3)
+# With its code hold the bundled model measures wrist 1.30x / 1.34x and log-kinetic FID 11.7 / 12.3
+# on these clips (without the hold: 1.48x / 1.58x and 14.1 / 14.8; real vs real FID 5.5-10.3).
+WRIST_ACC_MAX_RATIO = 1.5  # issue #11's goal
+FID_LK_MAX = 14.5
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +65,9 @@ def real_features(body):
 @pytest.mark.parametrize("wav", UNSEEN, ids=lambda p: p.stem)
 def test_motion_has_real_motions_kinetics_on_unseen_speech(generated, real_features, wav):
     """Issue #11's measures on speech it never heard: log-kinetic FID against real motion and the
-    wrist acceleration ratio (the retrained model: FID 14.1 / 14.8, wrist 1.48x / 1.58x; the model
-    before it: 22.8 / 25.8 and 2.5x / 3.0x, which these bounds refuse). Random codes through the
+    wrist acceleration ratio (the retrained model with its code hold: FID 11.7 / 12.3, wrist 1.30x /
+    1.34x; without the hold 14.1 / 14.8 and 1.48x / 1.58x, and the model before the retrain 22.8 /
+    25.8 and 2.5x / 3.0x, which these bounds refuse on LibriVox). Random codes through the
     same decoder score 13-36 on these 10 s clips: the kinetics come from the decoder, and two
     minutes of one speaker do not make the translator beat chance here (the model card)."""
     _, _, joints = generated[wav.name]
