@@ -567,6 +567,10 @@ def _links_moved_by(model, joints: set[int]) -> set[str]:
 
 
 URDF_TOP_KEYS = ("enabled", "margin_m", "ignore")
+# Broad phase of the URDF model: a link pair whose bounding spheres are this much beyond the
+# margin in every configuration asked about gets the spheres' distance (a lower bound) instead
+# of its capsules' (a URDF box is several capsules: the exact pairs cost most of a check).
+BROAD_PHASE_M = 0.05
 
 
 def _shape_capsules(shape) -> list[tuple[np.ndarray, np.ndarray, float]]:
@@ -640,7 +644,7 @@ class UrdfCollisionModel:
 
         # The tree: per link, its parent joint; the joints that move each link.
         movers: dict[str, set[int]] = {u.root: set()}  # link -> robot joints that move it
-        self._fk: list[tuple[int, int, np.ndarray, np.ndarray, int, float, float, str]] = []
+        self._fk: list[tuple] = []  # (parent, child, origin or None, axis, q column or -1, mult, off, type)
         lead_of = {}
         for jn, uj in u.joints.items():
             lead, mult, off = (jn, 1.0, 0.0) if uj.mimic is None else uj.mimic
@@ -648,12 +652,14 @@ class UrdfCollisionModel:
             lead_of[jn] = qi
             moving = uj.type in ("revolute", "continuous", "prismatic") and qi >= 0
             movers[uj.child] = movers[uj.parent] | ({qi} if moving else set())
+            x, y, z = uj.axis
+            kk = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
             self._fk.append(
                 (
                     u.link_index(uj.parent),
                     u.link_index(uj.child),
-                    uj.origin,
-                    uj.axis,
+                    None if np.array_equal(uj.origin, np.eye(4)) else uj.origin,
+                    uj.axis if uj.type == "prismatic" else (kk, kk @ kk),  # cross-product matrix, square
                     qi if moving else -1,
                     mult,
                     off,
@@ -703,6 +709,24 @@ class UrdfCollisionModel:
         self._radii = np.array([c.radius for c in caps])
         self._rsum = self._radii[self._pi] + self._radii[self._pj]
         self._cap_link = np.array([u.link_index(c.link) for c in caps], dtype=int)
+        # bounding spheres per capsule link (link frame) and, per capsule pair, its link pair
+        lk = {link: k for k, link in enumerate(self.links)}
+        centre, radius = np.zeros((len(self.links), 3)), np.zeros(len(self.links))
+        for link, k in lk.items():
+            mine = [c for c in caps if c.link == link]
+            ends = np.array([p for c in mine for p in (c.a, c.b)])
+            centre[k] = (ends.min(0) + ends.max(0)) / 2
+            radius[k] = max(
+                max(np.linalg.norm(np.subtract(c.a, centre[k])), np.linalg.norm(np.subtract(c.b, centre[k])))
+                + c.radius
+                for c in mine
+            )
+        self._sphere_link = np.array([u.link_index(link) for link in self.links], dtype=int)
+        self._sphere_centre = np.concatenate([centre, np.ones((len(centre), 1))], axis=1)  # (Lc, 4)
+        self._sphere_radius = radius
+        lp_index = {p: i for i, p in enumerate(self.link_pairs)}
+        self._lp = np.array([[lk[a], lk[b]] for a, b in self.link_pairs], dtype=int).reshape(-1, 2)
+        self._pair_lp = np.array([lp_index[p] for p in names], dtype=int)
         ends = np.array([[c.a, c.b] for c in caps], dtype=np.float64).reshape(-1, 2, 3)
         self._local = np.concatenate([ends, np.ones((len(caps), 2, 1))], axis=2)  # (C, 2, 4)
         self.moving_joints = tuple(sorted({i for link in self.links for i in movers[link]}))
@@ -749,32 +773,50 @@ class UrdfCollisionModel:
         t = np.empty((k, len(self.urdf.links), 4, 4))
         t[:, 0] = np.eye(4)
         for parent, child, origin, axis, qi, mult, off, kind in self._fk:
-            base = t[:, parent] @ origin
+            base = t[:, parent] if origin is None else t[:, parent] @ origin
             if qi < 0:
                 t[:, child] = base
                 continue
             v = mult * q[:, qi] + off
-            m = np.broadcast_to(np.eye(4), (k, 4, 4)).copy()
             if kind == "prismatic":
-                m[:, :3, 3] = v[:, None] * axis
-            else:
-                x, y, z = axis
-                kk = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-                sv, cv = np.sin(v)[:, None, None], np.cos(v)[:, None, None]
-                m[:, :3, :3] = np.eye(3) + sv * kk + (1.0 - cv) * (kk @ kk)
-            t[:, child] = base @ m
+                t[:, child] = base
+                t[:, child, :3, 3] += (base[:, :3, :3] @ axis) * v[:, None]
+                continue
+            # rotation about the child frame's origin: B R = B + sin v (B K) + (1 - cos v) (B K^2)
+            kk, kk2 = axis
+            b = base[:, :3, :3]
+            sv, cv = np.sin(v)[:, None, None], (1.0 - np.cos(v))[:, None, None]
+            t[:, child, :3, :3] = b + sv * (b @ kk) + cv * (b @ kk2)
+            t[:, child, :3, 3] = base[:, :3, 3]
+            t[:, child, 3] = (0.0, 0.0, 0.0, 1.0)
         return t
 
-    def capsule_points(self, q: np.ndarray) -> np.ndarray:
+    def capsule_points(self, q: np.ndarray, poses: np.ndarray | None = None) -> np.ndarray:
         """(K, C, 2, 3) capsule end points (m, the URDF's root frame) for configurations q (K, n)."""
-        t = self.link_poses(q)[:, self._cap_link]  # (K, C, 4, 4)
+        t = (self.link_poses(q) if poses is None else poses)[:, self._cap_link]  # (K, C, 4, 4)
         return np.einsum("kcij,cej->kcei", t[:, :, :3, :], self._local)
 
     def pair_distances(self, q: np.ndarray) -> np.ndarray:
-        """(K, P) surface distances of the checked capsule pairs (negative: overlapping)."""
-        pts = self.capsule_points(q)
-        a, b = pts[:, self._pi], pts[:, self._pj]
-        return segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - self._rsum
+        """(K, P) surface distances of the checked capsule pairs (negative: overlapping).
+
+        Exact for every pair whose links' bounding spheres come within ``margin_m +
+        BROAD_PHASE_M`` in some row of q; the others get the spheres' distance, which is at most
+        theirs and above the margin (so the guard decides the same)."""
+        poses = self.link_poses(q)
+        t = poses[:, self._sphere_link]  # (K, Lc, 4, 4)
+        c = np.einsum("klij,lj->kli", t[:, :, :3, :], self._sphere_centre)
+        lp = self._lp
+        d_lp = np.linalg.norm(c[:, lp[:, 0]] - c[:, lp[:, 1]], axis=-1) - self._sphere_radius[lp].sum(axis=1)
+        out = d_lp[:, self._pair_lp]  # (K, P) lower bounds
+        near = np.nonzero(d_lp.min(axis=0) < self.margin_m + BROAD_PHASE_M)[0] if len(d_lp) else []
+        if len(near):
+            cols = np.nonzero(np.isin(self._pair_lp, near))[0]
+            pts = self.capsule_points(q, poses)
+            a, b = pts[:, self._pi[cols]], pts[:, self._pj[cols]]
+            out[:, cols] = (
+                segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - self._rsum[cols]
+            )
+        return out
 
     def clearance(self, q: np.ndarray) -> np.ndarray:
         """(K,) the smallest surface distance over the checked pairs (inf when none)."""

@@ -181,3 +181,25 @@ def test_collision_section_with_a_urdf(tmp_path):
     # a neutral pose inside a link is refused, naming the pair
     with pytest.raises(InputError, match=r"collision: the neutral pose brings \w+ and \w+ within"):
         load_robot(_yaml(tmp_path, "collision: {margin_m: 0.2}\n"))
+
+
+def test_broad_phase_gives_exact_distances_near_and_lower_bounds_far():
+    """pair_distances is exact for every pair that comes near the margin and never above the
+    capsules' true distance (the guard decides as if every pair were computed)."""
+    from speechact.retarget_robot.collision import BROAD_PHASE_M
+
+    m = EXAMPLE.safety.collision
+    rng = np.random.default_rng(11)
+    lo = np.array([j.min_rad for j in EXAMPLE.joints])
+    hi = np.array([j.max_rad for j in EXAMPLE.joints])
+    for _ in range(20):
+        q = lo + rng.uniform(0, 1, size=(16, len(lo))) * (hi - lo)
+        pts = m.capsule_points(q)
+        a, b = pts[:, m._pi], pts[:, m._pj]
+        exact = segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - m._rsum
+        got = m.pair_distances(q)
+        assert (got <= exact + 1e-12).all()
+        near = exact < m.margin_m + BROAD_PHASE_M
+        np.testing.assert_allclose(got[near], exact[near], atol=1e-12)
+        assert (got[~near] >= m.margin_m).all()  # a bound stands in only well above the margin
+        np.testing.assert_allclose(m.clearance(q), exact.min(axis=1), atol=1e-12)
