@@ -26,8 +26,6 @@ from speechact.retarget_robot.ik import SMPL_TO_REP103, ArmIk, IkWeights, parse_
 from speechact.retarget_robot.kinematics import Chain
 from speechact.retarget_robot.retarget import Retargeter
 
-pytest.importorskip("yourdfpy")
-
 DATA = Path(__file__).resolve().parents[1] / "data"
 IK_SECTION = {
     arm: {"shoulder": f"{s}_shoulder_link", "elbow": f"{s}_forearm_link", "wrist": f"{s}_hand_link"}

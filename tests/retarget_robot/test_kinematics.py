@@ -8,11 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yourdfpy  # a dependency (pyproject): the reference FK; these tests must run, not skip
 
 from speechact.model.errors import InputError
 from speechact.retarget_robot.kinematics import Chain
-
-yourdfpy = pytest.importorskip("yourdfpy")
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE_URDF = ROOT / "config" / "robots" / "urdf" / "upper_body.urdf"
