@@ -260,7 +260,15 @@ def daemon(tmp_path_factory):
     d.stop()
 
 
-def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(daemon, tmp_path):
+def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(tmp_path):
+    daemon = Daemon(tmp_path)  # a fresh one: it starts asleep
+    try:
+        _stream_drives_the_daemon(daemon, tmp_path)
+    finally:
+        daemon.stop()
+
+
+def _stream_drives_the_daemon(daemon: Daemon, tmp_path: Path) -> None:
     start = daemon.present()
     assert start[rm.PITCH] > 0.3  # asleep: head bowed, antennas folded
     obs = Observer(daemon.port)
@@ -289,18 +297,19 @@ def test_stream_drives_the_daemon_within_limits_and_ends_at_neutral_motors_off(d
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_ctrl_c_or_sigterm_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path, sig):
+    start = daemon.present()
     p = subprocess.Popen(
         _stream(daemon.port, tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
     )
     obs = Observer(daemon.port)
     obs.start()
     try:
-        # wait until the stream drives the head (motors on, targets moving), then interrupt
+        # wait until the stream drives the head (it moved away from where it was), then interrupt
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and p.poll() is None:
-            if len(obs.samples) > 40 and daemon.motors() == "enabled":
+            if np.abs(daemon.present() - start).max() > 0.1 and daemon.motors() == "enabled":
                 break
-            time.sleep(0.1)
+            time.sleep(0.05)
         assert p.poll() is None, p.communicate()[1][-3000:]
         p.send_signal(sig)
         _, err = p.communicate(timeout=60)
