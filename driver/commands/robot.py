@@ -193,6 +193,9 @@ def check_robot(robot, poses: np.ndarray, frame: int | None = None) -> dict:
         if cm is None
         else {"margin_m": cm.margin_m, "pairs": len(cm.link_pairs), "links": list(cm.links)}
     )
+    if cm is not None and robot.urdf is not None:  # links drawn but without collision primitives
+        shaped = [n for n in robot.urdf.links if robot.urdf.visuals[n] or robot.urdf.collisions[n]]
+        report["collision"]["unchecked_links"] = [n for n in shaped if n not in cm.links]
     if robot.urdf is not None:
         u = robot.urdf
         report["urdf"] = {
@@ -231,6 +234,8 @@ def _table(report: dict, motion_name: str) -> str:
         else f"  self-collision guard: margin {c['margin_m']:g} m, {c['pairs']} link pairs "
         f"({', '.join(c['links'])})"
     )
+    if c is not None and c.get("unchecked_links"):
+        out.append(f"  not checked (no box/cylinder/sphere <collision>): {', '.join(c['unchecked_links'])}")
     if report.get("ik_arms"):
         out.append(f"  arms by inverse kinematics: {', '.join(report['ik_arms'])}")
     out.append(

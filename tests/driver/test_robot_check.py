@@ -35,6 +35,8 @@ def test_urdf_example_table_names_where_each_limit_came_from(capsys):
     assert "+0.000 urdf" in rows["l_elbow"] and "+2.200 yaml" in rows["l_elbow"]
     assert "direction left elbow" in rows["l_elbow"] and "XL430-W250" in rows["l_elbow"]
     assert "frame" in out and "2_scott_0_1_1_f300-600.npz" in out
+    assert "self-collision guard: margin 0.02 m" in out and "base_link" in out
+    assert "not checked (no box/cylinder/sphere <collision>): l_shoulder_link, r_shoulder_link" in out
 
 
 def test_report_matches_the_retargeter_and_flags_clipping(capsys):
