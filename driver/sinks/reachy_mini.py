@@ -104,6 +104,7 @@ class ReachyMiniBus(Bus):
         self._factory = client_factory or _sdk_client
         self.mini = None
         self._lost = False
+        self._torque_on = False
         self.servo_ids = ()  # no servo ids: the daemon addresses the motors
 
     @property
@@ -121,6 +122,10 @@ class ReachyMiniBus(Bus):
         self._lost = False
 
     def close(self) -> None:
+        """Disconnect; motors off first if they are still on (an open() cut short, e.g. by Ctrl-C
+        between motors-on and the control thread's start: the thread's own torque-off never ran)."""
+        if self.mini is not None and self._torque_on and not self._lost:
+            self.set_torque(False)
         mini, self.mini = self.mini, None
         if mini is None:
             return
@@ -157,8 +162,10 @@ class ReachyMiniBus(Bus):
         if enabled:
             if self.mini is None:
                 raise BusDisconnected(f"{self.where}: not connected")
+            self._torque_on = True
             self.mini.enable_motors()  # the SDK pins every target to the present pose first
             return
+        self._torque_on = False
         self.torque_off_sent = False
         self.torque_off_unconfirmed = AXES
         if self.mini is None:

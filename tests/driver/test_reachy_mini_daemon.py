@@ -97,6 +97,21 @@ finally:
 print(json.dumps(sink.stats()["buses"]["reachy-mini"]), flush=True)
 """
 )
+# The bus alone: motors on, then close() without the torque-off a control thread would send.
+CUT_SHORT = (
+    LOAD
+    + """
+import time
+from speechact.driver.sinks.reachy_mini import ReachyMiniBus
+bus = ReachyMiniBus("127.0.0.1", int(sys.argv[2]))
+bus.open()
+bus.set_torque(True)
+print("ON", flush=True)
+sys.stdin.readline()
+bus.close()
+print("CLOSED", bus.torque_off_sent, bus.torque_off_unconfirmed, flush=True)
+"""
+)
 
 
 def _reachy_python() -> str | None:
@@ -379,4 +394,23 @@ def test_watchdog_eases_to_neutral_with_motors_on_when_frames_stop(daemon):
     assert paused_motors == "enabled"  # the watchdog holds neutral; it does not let go
     assert resumed[rm.L_ANT] > NEUTRAL[rm.L_ANT] + 0.1
     _at_neutral(daemon)
+    assert daemon.motors() == "disabled"
+
+
+def test_close_turns_the_motors_off_when_open_was_cut_short(daemon):
+    cmd = [PY, "-c", CUT_SHORT, str(ROOT), str(daemon.port)]
+    p = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
+    )
+    try:
+        assert p.stdout.readline().strip() == "ON", p.stderr.read()[-3000:]
+        on = daemon.motors()
+        out, err = p.communicate("\n", timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 0, err[-3000:]
+    assert on == "enabled"
+    assert out.strip() == "CLOSED True ()"
     assert daemon.motors() == "disabled"
