@@ -205,16 +205,27 @@ class Bus(ABC):
         self.torque_off_sent = False  # the last torque-off reached the wire (the port was there)
 
     @abstractmethod
-    def open(self) -> None: ...
+    def open(self) -> None:
+        """Connect, check that every servo answers and is the model described, configure them
+        (torque stays off). Raises ``BusDisconnected`` (the port or interface cannot be opened),
+        ``BusTimeout`` (servos that did not answer, named), ``ServoError`` (a servo reports a
+        hardware error) or ``BusError`` (a wrong model); the link is closed again then."""
 
     @abstractmethod
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Turn torque off unless the last word to the servos was a torque-off (bounded in time,
+        like ``set_torque(False)``), then close the link. Idempotent; does not raise bus errors."""
 
     @abstractmethod
-    def read_positions(self) -> dict[str, float]: ...
+    def read_positions(self) -> dict[str, float]:
+        """{joint: rad} of the servos that answered this time (none while the link is down).
+        Single-servo faults are events, not exceptions; a lost link is reported and retried."""
 
     @abstractmethod
-    def write_positions(self, positions: dict[str, float]) -> None: ...
+    def write_positions(self, positions: dict[str, float]) -> None:
+        """Goal positions (one sync write / one CAN round), each clipped to the servo's tick or
+        command range; servos that are not ``ok`` are skipped. Never raises for single-servo
+        faults; an I/O error is a lost link (reported, retried in ``poll``)."""
 
     @abstractmethod
     def set_torque(self, enabled: bool) -> None:
@@ -222,7 +233,9 @@ class Bus(ABC):
         joints that did not confirm are left in ``torque_off_unconfirmed``."""
 
     def poll(self, now_s: float) -> list[str]:
-        """Maintenance between ticks; returns joints that recovered (resync them). Default: none."""
+        """Maintenance between ticks; returns joints that recovered (resync them). Raises
+        ``BusDisconnected`` once the link has been gone longer than its reconnect budget.
+        Default: none."""
         return []
 
     def suspect(self, joints: list[str]) -> None:
