@@ -444,7 +444,8 @@ class Robot:
     path: Path | None = None
     # The parsed URDF (``retarget_robot.urdf.UrdfModel``) when the description names one.
     urdf: object = field(default=None, compare=False, repr=False)
-    # Where each joint's limits came from: {joint: {"min_rad": "urdf" | "yaml", "max_rad": ...}}.
+    # Where each joint's limits came from, for a URDF or a calibration:
+    # {joint: {"min_rad": "urdf" | "yaml" | "calibration", "max_rad": ...}}.
     limit_origin: dict = field(default_factory=dict, compare=False, repr=False)
     # Arms retargeted by inverse kinematics (``retarget_robot.ik.IkArmSpec``), from ``ik:``.
     ik: tuple = field(default=(), compare=False, repr=False)
@@ -715,8 +716,14 @@ def _robot_from_dict(raw: dict, path: Path | None) -> Robot:
         cal = Path(calibration).expanduser()
         if not cal.is_absolute() and path is not None:
             cal = Path(path).parent / cal
+        before = {j.name: (j.min_rad, j.max_rad) for j in robot.joints}
         robot = apply_lerobot_calibration(robot, cal)
-    if urdf is not None:
+        for j in robot.joints:  # limits the calibration's ranges narrowed
+            origin = limit_origin.setdefault(j.name, {"min_rad": "yaml", "max_rad": "yaml"})
+            for k, key in enumerate(("min_rad", "max_rad")):
+                if getattr(j, key) != before[j.name][k]:
+                    origin[key] = "calibration"
+    if urdf is not None or limit_origin:
         from dataclasses import replace
 
         robot = replace(robot, urdf=urdf, limit_origin=limit_origin)

@@ -159,3 +159,15 @@ def test_help_has_an_example(capsys):
     out = capsys.readouterr().out
     assert "speechact robot check config/robots/urdf_upper_body.yaml" in out and "--preview" in out
     assert main(["robot"]) == 2  # no subcommand: the help, and a failure status
+
+
+def test_limits_narrowed_by_a_lerobot_calibration_say_so(tmp_path, capsys):
+    from tests.retarget_robot.test_feetech_description import _cal, _raw, _write
+
+    (tmp_path / "arm.json").write_text(json.dumps(_cal(gripper={"range_min": 1500, "range_max": 2600})))
+    raw = _raw()
+    raw["calibration"] = "arm.json"
+    rep = _json(capsys, [str(_write(tmp_path, raw)), "--frame", "0"])
+    rows = {r["name"]: r for r in rep["joints"]}
+    assert rows["gripper"]["min_from"] == rows["gripper"]["max_from"] == "calibration"
+    assert rows["shoulder_pan"]["min_from"] == "calibration"  # 900 ticks: inside the YAML's -1.8 rad
