@@ -407,11 +407,15 @@ def export_model(
     fp16: bool = False,
     verify: bool = True,
     progress: bool = True,
+    hold=None,
 ) -> dict:
     """Export a run folder to a model directory (see the module docstring). Returns a summary:
     ``out``, ``bytes`` per graph and in all, ``weights_dtype``, ``verify_max_abs_diff`` (None
-    when not verified)."""
+    when not verified). ``hold``: a ``CodeHold`` written as the model's default decoding
+    (``decoding`` in model.json); the check compares the graphs without it."""
     from tqdm import tqdm
+
+    from speechact.model.runtime import CodeHold
 
     out = Path(out_dir)
     _prepare_out(out)
@@ -430,13 +434,15 @@ def export_model(
                 _fp16_weights(path)
             graphs[name] = {"file": path.name, "bytes": path.stat().st_size, "sha256": file_sha256(path)}
         meta = metadata(bundle, graphs, "float16" if fp16 else "float32")
+        if hold is not None and hold.active:
+            meta["decoding"] = {"hold_bias": float(hold.bias), "hold_repeats": int(hold.repeats)}
         atomic_write_json(tmp / METADATA_FILE, meta)
         os.chmod(tmp / METADATA_FILE, 0o666 & ~_umask())
         diff = None
         if verify:
             clip = _check_clip()
-            ref = generate_offline(TorchRunner(None, bundle=bundle), clip)
-            got = generate_offline(OnnxRunner(tmp), clip)
+            ref = generate_offline(TorchRunner(None, bundle=bundle), clip, hold=CodeHold())
+            got = generate_offline(OnnxRunner(tmp), clip, hold=CodeHold())
             diff = _max_diff(ref, got)
             codes_agree = bool(np.array_equal(ref["codes"], got["codes"]))
             if not fp16 and (diff > VERIFY_TOLERANCE or not codes_agree):

@@ -20,4 +20,5 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 speechact train vqvae      --data "$data" --out "$run" --config "$cfg"
 speechact train translator --data "$data" --out "$run" --config "$cfg"
 speechact train face       --data "$data" --out "$run" --config "$cfg"
-speechact export --checkpoint "$run" --out "$export_dir" --fp16
+# the code hold the bundled model ships with (model card, "Code hold")
+speechact export --checkpoint "$run" --out "$export_dir" --fp16 --hold-bias 6 --hold-repeats 2

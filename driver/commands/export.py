@@ -45,16 +45,36 @@ def register(sub) -> None:
         action="store_true",
         help="store weight matrices as float16 (half the size; arithmetic stays float32)",
     )
+    p.add_argument(
+        "--hold-bias",
+        type=float,
+        metavar="B",
+        help="write a code hold into model.json as the model's default decoding (the bundled model: "
+        "6; see `speechact stream --help`)",
+    )
+    p.add_argument(
+        "--hold-repeats", type=int, metavar="N", help="with --hold-bias: at most N repeats (default 2)"
+    )
     p.add_argument("--no-verify", action="store_true", help="skip the onnxruntime-vs-torch check")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from speechact.model.errors import InputError
     from speechact.model.export import export_model
+    from speechact.model.runtime import CodeHold, hold_override
 
+    if args.hold_repeats is not None and args.hold_bias is None:
+        raise InputError("--hold-repeats needs --hold-bias")
+    hold = hold_override(CodeHold(), args.hold_bias, args.hold_repeats)
     summary = export_model(
-        args.checkpoint, args.out, fp16=args.fp16, verify=not args.no_verify, progress=not args.quiet
+        args.checkpoint,
+        args.out,
+        fp16=args.fp16,
+        verify=not args.no_verify,
+        progress=not args.quiet,
+        hold=hold,
     )
     for name, size in summary["bytes"].items():
         print(f"  {name:16s} {size / 1e6:8.2f} MB")

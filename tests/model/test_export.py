@@ -162,3 +162,20 @@ def test_conv_encoder_export_has_the_encoder_cache_and_the_onset_features(tmp_pa
     # a linear model's metadata keeps today's meaning
     lin = json.loads((tiny_model(tmp_path_factory).model_dir / METADATA_FILE).read_text())["translator"]
     assert (lin["audio_encoder"], lin["encoder_cache_size"], lin["lookahead_windows"]) == ("linear", 0, 0)
+
+
+def test_export_writes_the_code_hold_it_is_given(tiny, tmp_path, capsys):
+    """`speechact export --hold-bias 6 --hold-repeats 2`: the model's default decoding in model.json,
+    which the runtime then uses; the export's own check compares the graphs without it."""
+    from speechact.driver.cli import main
+    from speechact.model.runtime import CodeHold
+
+    out = tmp_path / "held"
+    assert main(["export", "--checkpoint", str(tiny.run_dir), "--out", str(out), "--quiet",
+                 "--hold-bias", "6", "--hold-repeats", "2"]) == 0  # fmt: skip
+    meta = json.loads((out / METADATA_FILE).read_text())
+    assert meta["decoding"] == {"hold_bias": 6.0, "hold_repeats": 2}
+    assert OnnxRunner(out).meta.hold == CodeHold(6.0, 2)
+    assert "decoding" not in json.loads((tiny.model_dir / METADATA_FILE).read_text())  # none by default
+    assert main(["export", "--checkpoint", str(tiny.run_dir), "--out", str(out), "--hold-repeats", "2"]) != 0
+    assert "--hold-repeats needs --hold-bias" in capsys.readouterr().err
