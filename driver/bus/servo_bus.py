@@ -4,7 +4,8 @@ A servo bus is a link (a serial port, a CAN interface) to a set of servos, one r
 (``ServoRecord``, its state a ``ServoState``). This base owns what does not depend on the wire:
 
 - ``open()``: connect, then the driver's handshake (every servo answers, is the model the
-  description says, is configured); any failure closes the link again and raises;
+  description says, is configured); any failure turns torque off on every servo (some may have
+  been enabled already), closes the link again and raises;
 - losing the link (``_lost``: reported once as ``BusDisconnected``), reconnecting it in
   ``poll`` every ``reconnect_interval_s`` (``ReconnectTimer``), bringing each servo back, and
   giving up after ``reconnect_timeout_s`` (``poll`` raises ``BusDisconnected``);
@@ -199,10 +200,21 @@ class ServoBus(Bus):
             try:
                 self._handshake()
             except BaseException:
-                self._drop()
+                self._abandon_open()
                 raise
             self._opened = True
             self._torque_off_current = False
+
+    def _abandon_open(self) -> None:
+        """A failed handshake may have left some servos enabled (MIT motors entered, servos
+        configured): torque off to every one, bounded like any torque-off, then drop the link."""
+        try:
+            if self._connected:
+                self.set_torque(False)
+        except Exception:  # noqa: BLE001 - the handshake's own error is the one to raise
+            pass
+        finally:
+            self._drop()
 
     def close(self) -> None:
         """Torque off (within ``torque_off_timeout_s``) unless the last word to the servos was a

@@ -4,10 +4,12 @@ port that vanished (close returns at once and reports every joint)."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import pytest
 
+from speechact.driver.bus.base import BusTimeout
 from speechact.driver.bus.can_mit import CanMitBus
 from speechact.driver.bus.dynamixel import DynamixelBus
 from speechact.driver.bus.feetech import FeetechBus
@@ -25,17 +27,18 @@ SERIAL = {
 SLACK_S = 0.5
 
 
-def _rig(kind: str, *, torque_off_timeout_s: float = 2.0, reply_ms: float = 20.0):
+def _rig(kind: str, *, torque_off_timeout_s: float = 2.0, reply_ms: float = 20.0, ghost: bool = False):
     """(bus, mock, robot, one reply timeout in s): a started mock and a bus on it, not opened.
     ``reply_ms`` sets the status / reply timeout, long enough that a chain that stopped
-    answering would overrun the time limit without it."""
+    answering would overrun the time limit without it. ``ghost``: one more joint, on an id
+    nobody answers."""
     if kind in SERIAL:
         example, chains, driver = SERIAL[kind]
         robot = load_robot(example_robot_path(example))
         mock = chains.chain_for_robot(robot).start()
         bus = driver(
             robot.buses[0],
-            robot.joints,
+            _joints(robot, ghost),
             port=mock.path,
             latency_timer_ms=reply_ms / 2,
             torque_off_timeout_s=torque_off_timeout_s,
@@ -45,13 +48,20 @@ def _rig(kind: str, *, torque_off_timeout_s: float = 2.0, reply_ms: float = 20.0
     mock = mit_motors.motors_for_robot(robot).start()
     bus = CanMitBus(
         robot.buses[0],
-        robot.joints,
+        _joints(robot, ghost),
         interface="virtual",
         channel=mock.channel,
         reply_timeout_ms=max(reply_ms, 15.0),
         torque_off_timeout_s=torque_off_timeout_s,
     )
     return bus, mock, robot, max(reply_ms, 15.0) / 1000.0
+
+
+def _joints(robot, ghost: bool) -> list:
+    joints = list(robot.joints)
+    if ghost:
+        joints.append(dataclasses.replace(joints[0], name="ghost", id=99))
+    return joints
 
 
 def _hold(bus, seconds: float) -> None:
@@ -170,3 +180,26 @@ def test_a_bad_time_limit_and_a_wrong_model_are_errors():
     dxl = load_robot(example_robot_path("dxl_upper_body"))
     with pytest.raises(ValueError, match="is not a mit model"):
         CanMitBus(robot.buses[0], dxl.joints[:1], interface="virtual", channel="x")
+
+
+def _enabled(mock) -> dict[int, bool]:
+    """Which simulated units have their drive on (servo torque enable; MIT motor enabled)."""
+    if hasattr(mock, "motors"):
+        return {i: m.enabled for i, m in mock.motors.items()}
+    return mock.torque()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_failed_open_leaves_no_servo_enabled(kind):
+    """A missing servo fails open() after the others were reached (CAN: they entered MIT mode,
+    enabled): they get their torque-off before the link is closed."""
+    bus, mock, robot, _ = _rig(kind, torque_off_timeout_s=0.5, ghost=True)
+    try:
+        with pytest.raises(BusTimeout, match="ghost"):
+            bus.open()
+        assert not bus.connected
+        assert not any(_enabled(mock).values())
+        assert "ghost" in bus.torque_off_unconfirmed
+    finally:
+        bus.close()
+        mock.close()
