@@ -3,7 +3,8 @@
 # Debian packages: chromium (viewer test), espeak-ng + sox (generated speech), libportaudio2
 # (sounddevice), pulseaudio + pulseaudio-utils + libasound2-plugins (the virtual microphone and
 # speaker the audio tests start: tests/fakes/pulse.py; PortAudio reaches them through ALSA's
-# pulse plugin), and python3-venv where a virtual environment is needed (below). The torch pin
+# pulse plugin), python3-gi + gir1.2-gst-plugins-base-1.0 (Reachy Mini's SDK, in its own virtual
+# environment .venv-reachy/), and python3-venv where a virtual environment is needed (below). The torch pin
 # in constraints/test.txt keeps the CPU build for tests only.
 #
 #   bash scripts/test.sh                 the whole suite, then the numerical comparisons again
@@ -44,6 +45,17 @@ if is_externally_managed "$PYTHON"; then
   PYTHON="$VENV_DIR/bin/python"
 fi
 "$PYTHON" -m pip install -q -c constraints/test.txt -e ".[train,wav2vec2,dev]"
+# Reachy Mini's SDK cannot share the test environment (it pins onnxruntime and websockets to older
+# releases and needs PyGObject, which has no wheel): a second virtual environment from Debian's
+# python3 that sees Debian's python3-gi; tests/driver/test_reachy_mini_daemon.py runs its daemon
+# (--mockup-sim) and client there. GStreamer's introspection data: the daemon loads it at start.
+if [ -x /usr/bin/python3 ] && command -v dpkg >/dev/null 2>&1; then
+  apt_install python3-gi gir1.2-gst-plugins-base-1.0 python3-venv
+  REACHY_VENV=.venv-reachy
+  [ -x "$REACHY_VENV/bin/python" ] || /usr/bin/python3 -m venv --system-site-packages "$REACHY_VENV"
+  "$REACHY_VENV/bin/python" -m pip install -q ".[reachy]"
+  export SPEECHACT_REACHY_PYTHON="$PWD/$REACHY_VENV/bin/python"
+fi
 "$PYTHON" -m pytest "$@"
 if [ $# -eq 0 ] && [ "$(uname -m)" = x86_64 ]; then
   # The same comparisons on AVX2 kernels (oneDNN, MKL, ATen), as on a CPU without AVX-512.

@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 from speechact.retarget_robot import reachy_mini as rm
+from tests.fakes import pulse
 
 ROOT = Path(__file__).resolve().parents[2]
 TAKE = ROOT / "tests" / "data" / "2_scott_0_1_1_f300-600.npz"
@@ -124,9 +125,16 @@ def _reachy_python() -> str | None:
 
 
 PY = _reachy_python()
-pytestmark = pytest.mark.skipif(
-    PY is None, reason="no Python with reachy-mini: set SPEECHACT_REACHY_PYTHON (see scripts/test.sh)"
-)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _needs_the_sdk():
+    """Skip without a Python that has reachy-mini; under CI (scripts/test.sh makes one) fail."""
+    if PY is None:
+        msg = "no Python with reachy-mini: set SPEECHACT_REACHY_PYTHON (scripts/test.sh makes .venv-reachy)"
+        if pulse.required():
+            pytest.fail(msg, pytrace=False)
+        pytest.skip(msg)
 
 
 def _free_port() -> int:
