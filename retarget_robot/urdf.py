@@ -150,6 +150,31 @@ class UrdfModel:
             link = j.parent
         return tuple(reversed(out))
 
+    def mesh_files(self) -> dict[str, Path | None]:
+        """Every mesh file the URDF names (visual or collision) -> where it is found, or None.
+
+        ``package://PKG/rest`` is looked for as ``rest`` beside the URDF and in the folders
+        above it (the usual ``PKG/urdf/robot.urdf`` + ``PKG/meshes/...`` layout); ``file://``
+        and plain paths relative to the URDF's folder. Meshes are never loaded."""
+        out: dict[str, Path | None] = {}
+        base = self.path.parent if self.path is not None else Path(".")
+        for shapes in (*self.visuals.values(), *self.collisions.values()):
+            for shape in shapes:
+                if shape.kind != "mesh" or shape.filename in out:
+                    continue
+                name = shape.filename
+                candidates: list[Path] = []
+                if name.startswith("package://"):
+                    rest = name[len("package://") :].split("/", 1)
+                    tail = rest[1] if len(rest) > 1 else rest[0]
+                    candidates = [d / tail for d in (base, *base.parents[:3])]
+                    candidates += [d / "/".join(rest) for d in (base, *base.parents[:3])]
+                else:
+                    plain = Path(name[len("file://") :] if name.startswith("file://") else name)
+                    candidates = [plain if plain.is_absolute() else base / plain]
+                out[name] = next((c for c in candidates if c.is_file()), None)
+        return out
+
     def link_index(self, link: str) -> int:
         return self._link_index[link]
 

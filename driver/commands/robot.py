@@ -204,9 +204,7 @@ def check_robot(robot, poses: np.ndarray, frame: int | None = None) -> dict:
             "links": len(u.links),
             "rotary_joints": list(u.rotary_joints),
             "not_driven": [n for n in u.rotary_joints if n not in robot.joint_names],
-            "meshes": sorted(
-                {s.filename for shapes in u.visuals.values() for s in shapes if s.kind == "mesh"}
-            ),
+            "meshes": {name: (str(found) if found else None) for name, found in u.mesh_files().items()},
         }
     if getattr(robot, "ik", ()):
         report["ik_arms"] = [spec.arm for spec in robot.ik]
@@ -218,7 +216,8 @@ def _table(report: dict, motion_name: str) -> str:
     u = report.get("urdf")
     if u:
         extra = f"; not driven: {', '.join(u['not_driven'])}" if u["not_driven"] else "; all driven"
-        meshes = f"; {len(u['meshes'])} mesh file(s), not loaded" if u["meshes"] else ""
+        found = sum(1 for v in u["meshes"].values() if v)
+        meshes = f"; {len(u['meshes'])} mesh file(s), {found} found, not loaded" if u["meshes"] else ""
         out.append(
             f"  urdf: {u['path']}  ({u['name']}: {u['links']} links, "
             f"{len(u['rotary_joints'])} revolute joints{extra}{meshes})"

@@ -171,3 +171,19 @@ def test_limits_narrowed_by_a_lerobot_calibration_say_so(tmp_path, capsys):
     rows = {r["name"]: r for r in rep["joints"]}
     assert rows["gripper"]["min_from"] == rows["gripper"]["max_from"] == "calibration"
     assert rows["shoulder_pan"]["min_from"] == "calibration"  # 900 ticks: inside the YAML's -1.8 rad
+
+
+def test_a_urdf_with_missing_meshes_checks_and_previews(tmp_path, capsys):
+    from tests.retarget_robot.test_urdf_viewer import TURNED_URDF
+
+    (tmp_path / "turned.urdf").write_text(TURNED_URDF)
+    (tmp_path / "r.yaml").write_text(
+        "name: t\nurdf: turned.urdf\nbuses: {dxl: {kind: dynamixel, port: /dev/null}}\n"
+        "defaults: {model: XM430-W350, max_velocity_rad_s: 2.0, max_acceleration_rad_s2: 20.0}\n"
+        "joints:\n  - {name: j1, id: 1, source: {rotation: [Neck, Head], order: YXZ, axis: Y}}\n"
+    )
+    out = tmp_path / "p.png"
+    rc = main(["robot", "check", str(tmp_path / "r.yaml"), "--preview", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and out.read_bytes().startswith(PNG_MAGIC)
+    assert "1 mesh file(s), 0 found, not loaded" in text and "not driven: j2" in text

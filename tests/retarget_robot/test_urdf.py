@@ -290,3 +290,18 @@ def test_ik_example_names_the_urdf_links_of_both_arms():
     assert robot.urdf is not None and [a.arm for a in robot.ik] == ["left", "right"]
     assert robot.joint_names == load_robot(EXAMPLE).joint_names
     assert load_robot(EXAMPLE).ik == ()
+
+
+def test_mesh_files_are_found_or_reported_missing_never_loaded(tmp_path):
+    pkg = tmp_path / "my_robot"
+    (pkg / "urdf").mkdir(parents=True)
+    (pkg / "meshes").mkdir()
+    (pkg / "meshes" / "a.stl").write_text("not a real mesh: never read")
+    text = TINY_URDF.replace("package://gone/a.stl", "package://my_robot/meshes/a.stl")
+    text = text.replace(
+        '<link name="b"/>',
+        '<link name="b"><visual><geometry><mesh filename="b.dae"/></geometry></visual></link>',
+    )
+    (pkg / "urdf" / "r.urdf").write_text(text)
+    u = load_urdf(pkg / "urdf" / "r.urdf")
+    assert u.mesh_files() == {"package://my_robot/meshes/a.stl": pkg / "meshes" / "a.stl", "b.dae": None}
