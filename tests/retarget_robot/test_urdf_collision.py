@@ -7,6 +7,8 @@ import textwrap
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from speechact.model.data.motion import load_body_poses
 from speechact.model.errors import InputError
@@ -203,3 +205,41 @@ def test_broad_phase_gives_exact_distances_near_and_lower_bounds_far():
         np.testing.assert_allclose(got[near], exact[near], atol=1e-12)
         assert (got[~near] >= m.margin_m).all()  # a bound stands in only well above the margin
         np.testing.assert_allclose(m.clearance(q), exact.min(axis=1), atol=1e-12)
+
+
+_N = len(EXAMPLE.joints)
+_values = st.one_of(st.floats(-3.0, 3.0), st.sampled_from([np.nan, np.inf, 1e6, -1e6]))
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    present=st.lists(st.floats(0.0, 1.0), min_size=_N, max_size=_N),
+    frame_values=st.lists(st.lists(_values, min_size=_N, max_size=_N), min_size=1, max_size=12),
+    gaps=st.lists(st.floats(0.0, 0.4), min_size=12, max_size=12),
+)
+def test_property_margin_and_limits_hold_with_urdf_capsules(present, frame_values, gaps):
+    """As test_collision's property test, on the URDF capsules: whatever the targets, every limit
+    holds and from the first clear command on every command keeps the margin (this also checks
+    the guard's distance bound, which skips the kinematics, against the URDF's levers)."""
+    m = EXAMPLE.safety.collision
+    lim = JointLimits.from_joints(EXAMPLE.joints)
+    start = lim.min_rad + np.array(present) * (lim.max_rad - lim.min_rad)
+    frames, t = [], 0.0
+    for i, q in enumerate(frame_values):
+        t += gaps[i]
+        frames.append((t, np.array(q, dtype=np.float64)))
+    sup = Supervisor(lim, EXAMPLE.safety, 0.01)
+    sup.start(start, 0.0)
+    cmds, i = [sup.filter.q.copy()], 0
+    for k in range(300):
+        now = k * 0.01
+        while i < len(frames) and frames[i][0] <= now:
+            sup.push(i / 30, frames[i][1], now)
+            i += 1
+        cmds.append(sup.tick(now))
+    cmds = np.array(cmds)
+    _check_limits(cmds, 0.01, lim)
+    c = m.clearance(cmds)
+    clear = np.nonzero(c >= m.margin_m)[0]
+    if len(clear):
+        assert c[clear[0] :].min() >= m.margin_m - TOL, c[clear[0] :].min()
