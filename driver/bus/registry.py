@@ -207,7 +207,7 @@ BUS_KINDS: dict[str, BusKind] = {
             _can_mock,
             _can_serve,
             _can_guard,
-            scan="speechact.driver.bus.can_mit:scan_spec",
+            scan="speechact.driver.bus.can_scan:scan_spec",
             scan_options=("ids", "model"),
             answers_every_write=True,
         ),

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from speechact.driver.bus.can_mit import scan
+from speechact.driver.bus.can_scan import scan
 from speechact.driver.cli import main
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.sim.mit_motors import motors_for_robot
