@@ -16,6 +16,18 @@ def add_expressiveness_argument(p) -> None:
     )
 
 
+def add_duration_argument(p) -> None:
+    """``--duration-s S`` (the old ``--duration S`` kept as an alias) into ``args.duration``."""
+    p.add_argument(
+        "--duration-s",
+        "--duration",  # the old spelling, kept as an alias
+        dest="duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of stream time",
+    )
+
+
 def add_hold_arguments(p) -> None:
     """``--hold-bias B`` / ``--hold-repeats N``: the code hold (defaults: the model's own)."""
     p.add_argument(

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from speechact.driver import sync
-from speechact.driver.commands.options import add_model_arguments, hold_from_args
+from speechact.driver.commands.options import add_duration_argument, add_model_arguments, hold_from_args
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
 
@@ -61,14 +61,7 @@ def register(sub) -> None:
     o = p.add_argument_group("output")
     o.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
     o.add_argument("--fast", action="store_true", help="do not pace in real time (with --record, no robot)")
-    o.add_argument(
-        "--duration-s",
-        "--duration",  # the old spelling, kept as an alias
-        dest="duration",
-        type=float,
-        metavar="S",
-        help="stop after S seconds of stream time",
-    )
+    add_duration_argument(o)
     o.add_argument(
         "--record",
         metavar="OUT.npz|OUT.bvh",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from speechact.driver import sync
-from speechact.driver.commands.options import add_model_arguments
+from speechact.driver.commands.options import add_duration_argument, add_model_arguments
 from speechact.driver.sinks import avatar, robot
 from speechact.model.errors import InputError
 
@@ -47,14 +47,7 @@ def register(sub) -> None:
     )
     src.add_argument("--fast", action="store_true", help="do not pace files in real time")
     src.add_argument("--block-ms", type=float, default=20.0, help="audio block size (default 20 ms)")
-    src.add_argument(
-        "--duration-s",
-        "--duration",  # the old spelling, kept as an alias
-        dest="duration",
-        type=float,
-        metavar="S",
-        help="stop after S seconds of stream time",
-    )
+    add_duration_argument(src)
     add_model_arguments(p)
     o = p.add_argument_group("output")
     o.add_argument(
