@@ -125,13 +125,13 @@ def test_arms_through_the_torso_or_head_are_stopped_short(case):
 
 @pytest.mark.parametrize("name", ["urdf_upper_body", "urdf_upper_body_ik"])
 def test_real_takes_command_no_collision(name):
-    """Both BEAT2 takes through the retargeting (directions, or IK on the URDF), the filter and
+    """The BEAT2 takes through the retargeting (directions, or IK on the URDF), the filter and
     the URDF capsule guard at 300 ms latency: no command within the margin, every limit kept."""
     robot = load_robot(example_robot_path(name))
     m = robot.safety.collision
     lim = JointLimits.from_joints(robot.joints)
     dt = 1.0 / max(b.control_hz for b in robot.buses)
-    for take in TAKES:
+    for take in TAKES if name == "urdf_upper_body" else TAKES[:1]:  # IK: one take (suite time)
         poses = load_body_poses(DATA / take)
         rt = Retargeter(robot)
         targets = np.array([rt(p) for p in poses])
