@@ -85,5 +85,17 @@ def test_cli_lists_every_subcommand():
     out = subprocess.run(
         [sys.executable, "-m", "speechact.driver.cli", "--help"], capture_output=True, text=True, timeout=60
     ).stdout
-    for cmd in ("demo", "generate", "stream", "train", "export", "eval", "mock-bus", "bus"):
+    for cmd in (
+        "demo",
+        "generate",
+        "stream",
+        "say",
+        "devices",
+        "robot",
+        "train",
+        "export",
+        "eval",
+        "mock-bus",
+        "bus",
+    ):
         assert cmd in out
