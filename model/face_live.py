@@ -40,8 +40,10 @@ time, so offline = streaming holds bit for bit):
   ``EYE_PITCH_UP_MAX_RAD``, ``EYE_PITCH_DOWN_MAX_RAD``.
   Saccade times and targets are seeded by (seed, frame index) like the blinks.
 
-Cost (``benchmarks/face_live_bench.py``): about 0.4 ms of CPU per frame at the median (the
-LPC and the roots of a degree-16 polynomial in ``feed``, 0.12 ms for the rest), 1-3 % of one
+Cost (``benchmarks/face_live_bench.py``): about 0.045 ms of CPU per frame at the median for
+blinks, gaze and mouth (plain float arithmetic: a frame's few 3x3 rotations cost more as NumPy
+arrays than their arithmetic) and, in ``feed``, the LPC and the roots of a degree-16 polynomial
+(one LAPACK eigenvalue call per voiced frame, batched over the frames of a feed), 1 % of one
 core at 30 fps. Latency added: none (everything a frame uses is complete at the frame's end,
 before its MFCC frame).
 """
@@ -215,6 +217,58 @@ def lpc_formants_hz(window: np.ndarray) -> tuple[float, float] | None:
     return float(f1[0]), float(f2[0])
 
 
+_WINDOW_OFFSETS = np.arange(-ANALYSIS_WINDOW_SAMPLES, 0)  # a window ending just before index e
+_TOEPLITZ_INDEX = np.abs(np.arange(LPC_ORDER)[:, None] - np.arange(LPC_ORDER)[None, :])  # (p, p)
+_COMPANION_SUBDIAG = np.eye(LPC_ORDER, k=-1)  # (p, p): ones below the diagonal, as np.roots
+
+
+def _lpc_formants_batch(windows: np.ndarray) -> list[tuple[float, float] | None]:
+    """``lpc_formants_hz`` of each row of (k, n) float64 windows, with the same floats: the same
+    elementwise operations, one ``np.dot`` per autocorrelation lag (the dot products that
+    ``np.correlate`` takes), and the LAPACK solve and eigenvalue routines once per row inside
+    one batched call. Rows that the per-window path treats specially (zero energy, a singular
+    system, a root at 0) go through ``lpc_formants_hz`` itself."""
+    k, n = windows.shape
+    p = LPC_ORDER
+    x = np.empty_like(windows)
+    x[:, 0] = windows[:, 0]
+    x[:, 1:] = windows[:, 1:] - PRE_EMPHASIS * windows[:, :-1]
+    x *= _HAMMING[:n]
+    r = np.empty((k, p + 1))
+    for i in range(k):
+        xi = x[i]
+        r[i, 0] = np.dot(xi, xi)
+        for lag in range(1, p + 1):
+            r[i, lag] = np.dot(xi[lag:], xi[: n - lag])
+    out: list[tuple[float, float] | None] = [None] * k
+    rows = np.flatnonzero(r[:, 0] > 1e-10)  # the others: None, as lpc_formants_hz
+    if rows.shape[0] == 0:
+        return out
+    r = r[rows]
+    r[:, 0] *= 1.0 + 1e-4
+    try:
+        a = np.linalg.solve(r[:, _TOEPLITZ_INDEX], -r[:, 1:, None])[:, :, 0]
+    except np.linalg.LinAlgError:  # a singular row: each row on its own (None for that one)
+        return [lpc_formants_hz(w) for w in windows]
+    if not np.all(a[:, -1] != 0.0) or not np.all(np.isfinite(a)):
+        return [lpc_formants_hz(w) for w in windows]  # np.roots strips a root at 0: its path
+    companion = np.broadcast_to(_COMPANION_SUBDIAG, (rows.shape[0], p, p)).copy()
+    companion[:, 0, :] = -a / 1.0  # np.roots: A[0, :] = -p[1:] / p[0] with p[0] = 1
+    roots = np.linalg.eigvals(companion).astype(np.complex128, copy=False)
+    f = np.angle(roots) * SAMPLE_RATE_HZ / (2.0 * np.pi)
+    bw = -np.log(np.maximum(np.abs(roots), 1e-9)) * SAMPLE_RATE_HZ / np.pi
+    keep = (roots.imag > 0) & (f > FORMANT_MIN_HZ) & (bw < FORMANT_MAX_BANDWIDTH_HZ)
+    for j, i in enumerate(rows.tolist()):
+        fs = sorted(f[j][keep[j]].tolist())
+        f1 = next((v for v in fs if F1_RANGE_HZ[0] <= v <= F1_RANGE_HZ[1]), None)
+        if f1 is None:
+            continue
+        f2 = next((v for v in fs if v > f1 + 150.0 and F2_RANGE_HZ[0] <= v <= F2_RANGE_HZ[1]), None)
+        if f2 is not None:
+            out[i] = (f1, f2)
+    return out
+
+
 def vowel_posterior(f1_hz: float, f2_hz: float) -> np.ndarray:
     """(5,) soft classification of (F1, F2) among A, I, U, E, O (sums to 1)."""
     d2 = np.sum((_bark(np.array([f1_hz, f2_hz])) - _VOWEL_BARK) ** 2, axis=1)  # (5,)
@@ -250,6 +304,75 @@ def eye_rotvec(yaw_rad: float, pitch_rad: float) -> np.ndarray:
     return axis * angle
 
 
+# Per-frame geometry on Python floats: a frame's few 3x3 rotations cost far less this way than
+# as NumPy arrays of nine elements (the same formulas as _rotvec_to_matrix, _matrix_angle and
+# eye_rotvec, equal to them to float64 rounding). A matrix is a tuple of its three rows.
+_IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def _rotvec_rows(x: float, y: float, z: float) -> tuple:
+    """Rodrigues: axis-angle (x, y, z) -> the rotation matrix's rows."""
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < 1e-12:
+        return _IDENTITY
+    kx, ky, kz = x / theta, y / theta, z / theta
+    s, c = math.sin(theta), 1.0 - math.cos(theta)
+    # I + s K + c K^2 with K the cross-product matrix of k and K^2 = k k^T - I
+    return (
+        (1.0 + c * (kx * kx - 1.0), -s * kz + c * kx * ky, s * ky + c * kx * kz),
+        (s * kz + c * kx * ky, 1.0 + c * (ky * ky - 1.0), -s * kx + c * ky * kz),
+        (-s * ky + c * kx * kz, s * kx + c * ky * kz, 1.0 + c * (kz * kz - 1.0)),
+    )
+
+
+def _matmul_rows(a: tuple, b: tuple) -> tuple:
+    """a @ b for 3x3 row tuples."""
+    b0, b1, b2 = b
+    return tuple(
+        (
+            r0 * b0[0] + r1 * b1[0] + r2 * b2[0],
+            r0 * b0[1] + r1 * b1[1] + r2 * b2[1],
+            r0 * b0[2] + r1 * b1[2] + r2 * b2[2],
+        )
+        for r0, r1, r2 in a
+    )
+
+
+def _relative_angle(a: tuple, b: tuple) -> float:
+    """Rotation angle (rad) of a^T b: trace(a^T b) = the sum of the elementwise products."""
+    t = sum(x * y for ra, rb in zip(a, b, strict=True) for x, y in zip(ra, rb, strict=True))
+    return math.acos(min(1.0, max(-1.0, (t - 1.0) * 0.5)))
+
+
+def _eye_rotvec_floats(yaw_rad: float, pitch_rad: float) -> tuple[float, float, float]:
+    """``eye_rotvec`` on floats."""
+    cy, sy, cp, sp = math.cos(yaw_rad), math.sin(yaw_rad), math.cos(pitch_rad), math.sin(pitch_rad)
+    # R = [[cy, sy sp, sy cp], [0, cp, -sp], [-sy, cy sp, cy cp]]
+    angle = math.acos(min(1.0, max(-1.0, (cy + cp + cy * cp - 1.0) * 0.5)))
+    if angle < 1e-12:
+        return 0.0, 0.0, 0.0
+    k = angle / (2.0 * math.sin(angle))
+    return (cy * sp + sp) * k, (sy * cp + sy) * k, -sy * sp * k
+
+
+_VOWEL_BARK_ROWS = tuple(tuple(float(v) for v in row) for row in _VOWEL_BARK)
+_VOWEL_OPEN_LIST = tuple(float(v) for v in _VOWEL_OPEN)
+
+
+def _bark_float(f: float) -> float:
+    return 26.81 * f / (1960.0 + f) - 0.53
+
+
+def _vowel_posterior_floats(f1_hz: float, f2_hz: float) -> list[float]:
+    """``vowel_posterior`` on floats."""
+    b1, b2 = _bark_float(f1_hz), _bark_float(f2_hz)
+    d2 = [(b1 - v1) ** 2 + (b2 - v2) ** 2 for v1, v2 in _VOWEL_BARK_ROWS]
+    lo, s2 = min(d2), 2.0 * VOWEL_SIGMA_BARK**2
+    w = [math.exp(-(d - lo) / s2) for d in d2]
+    total = sum(w)
+    return [v / total for v in w]
+
+
 class _AudioAnalysis:
     """Per completed frame: (level dB, formants or None) of the window ending at its last sample."""
 
@@ -266,14 +389,24 @@ class _AudioAnalysis:
         x = np.asarray(samples, np.float32).reshape(-1)
         self._buf = np.concatenate([self._buf, x])
         end_all = self._start + self._buf.shape[0]
+        ends = []  # buffer index one past each newly complete frame's last sample
         while frame_end_sample(self._next) <= end_all:
-            e = frame_end_sample(self._next) - self._start
-            w = self._buf[e - ANALYSIS_WINDOW_SAMPLES : e].astype(np.float64)
-            ms = float(np.dot(w, w)) / ANALYSIS_WINDOW_SAMPLES
-            level_db = max(10.0 * math.log10(ms), LEVEL_FLOOR_DB) if ms > 0 else LEVEL_FLOOR_DB
-            formants = lpc_formants_hz(w) if level_db > LEVEL_FLOOR_DB + 20.0 else None
-            self.pending.append((level_db, formants))
+            ends.append(frame_end_sample(self._next) - self._start)
             self._next += 1
+        if ends:
+            # every complete frame's window at once: (k, 512) float64, rows in frame order
+            idx = np.asarray(ends)[:, None] + _WINDOW_OFFSETS
+            windows = self._buf[idx].astype(np.float64)
+            levels = []
+            for w in windows:
+                ms = float(np.dot(w, w)) / ANALYSIS_WINDOW_SAMPLES
+                levels.append(max(10.0 * math.log10(ms), LEVEL_FLOOR_DB) if ms > 0 else LEVEL_FLOOR_DB)
+            voiced = [i for i, level_db in enumerate(levels) if level_db > LEVEL_FLOOR_DB + 20.0]
+            formants: list = [None] * len(levels)
+            if voiced:
+                for i, f in zip(voiced, _lpc_formants_batch(windows[voiced]), strict=True):
+                    formants[i] = f
+            self.pending.extend(zip(levels, formants, strict=True))
         keep_from = frame_end_sample(self._next - 1) - ANALYSIS_WINDOW_SAMPLES - self._start
         if keep_from > 0:
             self._buf = self._buf[keep_from:]
@@ -303,21 +436,21 @@ class FaceLive:
             self.seed = int(seed)
         self._audio.reset()
         self._n = 0
-        self._post = np.full(len(VISEME_NAMES), 1.0 / len(VISEME_NAMES))
+        self._post = [1.0 / len(VISEME_NAMES)] * len(VISEME_NAMES)
         self._ref_db = MOUTH_REF_INIT_DB
         self._floor_db = NOISE_FLOOR_INIT_DB
         self._mouth = 0.0
         self._speaking = 0.0
-        self._prev_head: np.ndarray | None = None
+        self._prev_head: tuple | None = None  # rows of the last frame's head rotation
         self._next_blink = self._first_interval_frames(_TAG_BLINK, BLINK_RATE_REST_PER_MIN)
         self._blink_start = -(10**9)
         self._blink_frames = 1.0
-        self._fix_target = np.zeros(2)  # (yaw, pitch) offset from the listener (rad)
+        self._fix_target = (0.0, 0.0)  # (yaw, pitch) offset from the listener (rad)
         self._next_saccade = 0
         self._eye = None  # (yaw, pitch) of the gaze direction in the head frame, last frame
         self._listener = None  # (3,) unit world direction of the listener
         drift = _rng(self.seed, 0, _TAG_DRIFT)
-        self._drift_phase = drift.uniform(0.0, 2.0 * np.pi, (2, len(DRIFT_PERIODS_S)))
+        self._drift_phase = drift.uniform(0.0, 2.0 * np.pi, (2, len(DRIFT_PERIODS_S))).tolist()
 
     def _first_interval_frames(self, tag: int, rate_per_min: float) -> int:
         """Frames to the first blink: a uniform fraction of one mean interval."""
@@ -343,11 +476,12 @@ class FaceLive:
             above = 1.0 if level_db > self._ref_db else 0.0
             self._ref_db += MOUTH_REF_STEP_DB * (above - (1.0 - MOUTH_REF_QUANTILE))
         if formants is not None and gate > 0.0:
-            post = vowel_posterior(*formants)
-            self._post = self._post + VISEME_SMOOTHING * gate * (post - self._post)
+            post, g = _vowel_posterior_floats(*formants), VISEME_SMOOTHING * gate
+            self._post = [old + g * (new - old) for old, new in zip(self._post, post, strict=True)]
         drive = gate * loud
-        visemes = (drive * self._post).astype(np.float32)
-        shape = MOUTH_SHAPE_MIN + (1.0 - MOUTH_SHAPE_MIN) * float(np.dot(self._post, _VOWEL_OPEN))
+        visemes = np.array([drive * v for v in self._post], np.float32)
+        opening = sum(v * o for v, o in zip(self._post, _VOWEL_OPEN_LIST, strict=True))
+        shape = MOUTH_SHAPE_MIN + (1.0 - MOUTH_SHAPE_MIN) * opening
         target = drive * shape
         k = MOUTH_ATTACK if target > self._mouth else MOUTH_RELEASE
         self._mouth = min(max(self._mouth + k * (target - self._mouth), 0.0), 1.0)
@@ -357,7 +491,7 @@ class FaceLive:
         head = self._head_rotation(poses)
         head_speed = 0.0
         if self._prev_head is not None:
-            head_speed = _matrix_angle(self._prev_head.T @ head) * FPS
+            head_speed = _relative_angle(self._prev_head, head) * FPS
         self._prev_head = head
         blink = self._blink(n, head_speed)
         eyes = self._gaze(n, head)
@@ -388,11 +522,12 @@ class FaceLive:
         return g
 
     @staticmethod
-    def _head_rotation(poses: np.ndarray) -> np.ndarray:
-        p = np.asarray(poses, np.float64)
-        r = np.eye(3)
+    def _head_rotation(poses: np.ndarray) -> tuple:
+        """The head's world rotation (rows) from the chain pelvis .. head of ``poses``."""
+        p = np.asarray(poses).tolist()
+        r = _IDENTITY
         for j in _HEAD_CHAIN:
-            r = r @ _rotvec_to_matrix(p[3 * j : 3 * j + 3])
+            r = _matmul_rows(r, _rotvec_rows(p[3 * j], p[3 * j + 1], p[3 * j + 2]))
         return r
 
     def _blink(self, n: int, head_speed: float) -> float:
@@ -416,51 +551,56 @@ class FaceLive:
         c = BLINK_CLOSE_FRACTION
         return _smoothstep(t / c) if t < c else 1.0 - _smoothstep((t - c) / (1.0 - c))
 
-    def _gaze(self, n: int, head: np.ndarray) -> np.ndarray:
+    def _gaze(self, n: int, head: tuple) -> np.ndarray:
         if n >= self._next_saccade:
             rng = _rng(self.seed, n, _TAG_GAZE)
             p_look = P_LOOK_AT_LISTENER_LISTENING + self._speaking * (
                 P_LOOK_AT_LISTENER_SPEAKING - P_LOOK_AT_LISTENER_LISTENING
             )
             if rng.random() < p_look:
-                self._fix_target = rng.uniform(-1.0, 1.0, 2) * np.array(FACE_SACCADE_RAD)
+                u = rng.uniform(-1.0, 1.0, 2)
+                self._fix_target = (float(u[0]) * FACE_SACCADE_RAD[0], float(u[1]) * FACE_SACCADE_RAD[1])
                 hold_s = rng.uniform(*FIXATION_FACE_S)
             else:
                 yaw = rng.uniform(*AVERSION_YAW_RAD) * (1.0 if rng.random() < 0.5 else -1.0)
-                self._fix_target = np.array([yaw, rng.uniform(*AVERSION_PITCH_RAD)])
+                self._fix_target = (float(yaw), float(rng.uniform(*AVERSION_PITCH_RAD)))
                 hold_s = rng.uniform(*FIXATION_AVERSION_S)
             self._next_saccade = n + max(1, int(round(hold_s * FPS)))
         t_s = n / FPS
-        drift = (
+        angles = [2.0 * math.pi * t_s / period for period in DRIFT_PERIODS_S]
+        drift_yaw, drift_pitch = (  # (yaw, pitch): a sum of three seeded-phase sinusoids
             DRIFT_AMPLITUDE_RAD
-            * np.sum(np.sin(2.0 * np.pi * t_s / np.array(DRIFT_PERIODS_S) + self._drift_phase), axis=1)
+            * sum(math.sin(a + ph) for a, ph in zip(angles, phases, strict=True))
             / math.sqrt(len(DRIFT_PERIODS_S))
-        )  # (2,) yaw, pitch
+            for phases in self._drift_phase
+        )
         # The listener is where the head faces on average (the speaker turns to them): a slow
         # running mean of the head's forward direction; fast head motion leaves it in place,
         # so the eyes counter-rotate (VOR) and stay on the listener.
-        forward = head[:, 2]  # the head's +z (the face's direction) in the world
+        forward = (head[0][2], head[1][2], head[2][2])  # the head's +z (the face's direction)
         if self._listener is None:
-            self._listener = forward.copy()
-        self._listener += LISTENER_SMOOTHING * (forward - self._listener)
-        self._listener /= max(float(np.linalg.norm(self._listener)), 1e-9)
-        d = head.T @ self._listener  # listener direction in the head frame
-        yaw = math.atan2(d[0], d[2]) + self._fix_target[0] + drift[0]
-        pitch = math.atan2(-d[1], math.hypot(d[0], d[2])) + self._fix_target[1] + drift[1]
-        want = np.array([yaw, pitch])
+            self._listener = forward
+        lx, ly, lz = (v + LISTENER_SMOOTHING * (f - v) for v, f in zip(self._listener, forward, strict=True))
+        size = max(math.sqrt(lx * lx + ly * ly + lz * lz), 1e-9)
+        self._listener = (lx / size, ly / size, lz / size)
+        # the listener direction in the head frame: head^T @ listener
+        d0, d1, d2 = (sum(head[i][j] * self._listener[i] for i in range(3)) for j in range(3))
+        yaw = math.atan2(d0, d2) + self._fix_target[0] + drift_yaw
+        pitch = math.atan2(-d1, math.hypot(d0, d2)) + self._fix_target[1] + drift_pitch
         if self._eye is None:
-            self._eye = want
-        step = want - self._eye
-        size = float(np.hypot(*step))
+            self._eye = (yaw, pitch)
+        step_yaw, step_pitch = yaw - self._eye[0], pitch - self._eye[1]
+        size = math.hypot(step_yaw, step_pitch)
         if size > SACCADE_STEP_RAD_PER_FRAME:
-            step *= SACCADE_STEP_RAD_PER_FRAME / size
-        self._eye = self._eye + step
-        yaw_c = min(max(float(self._eye[0]), -EYE_YAW_MAX_RAD), EYE_YAW_MAX_RAD)
-        pitch_c = min(max(float(self._eye[1]), -EYE_PITCH_UP_MAX_RAD), EYE_PITCH_DOWN_MAX_RAD)
+            step_yaw *= SACCADE_STEP_RAD_PER_FRAME / size
+            step_pitch *= SACCADE_STEP_RAD_PER_FRAME / size
+        self._eye = (self._eye[0] + step_yaw, self._eye[1] + step_pitch)
+        yaw_c = min(max(self._eye[0], -EYE_YAW_MAX_RAD), EYE_YAW_MAX_RAD)
+        pitch_c = min(max(self._eye[1], -EYE_PITCH_UP_MAX_RAD), EYE_PITCH_DOWN_MAX_RAD)
         verge = math.atan2(0.5 * INTERPUPILLARY_M, LISTENER_DISTANCE_M)  # each eye turns inwards
-        left = eye_rotvec(max(yaw_c - verge, -EYE_YAW_MAX_RAD), pitch_c)  # the left eye is at +x
-        right = eye_rotvec(min(yaw_c + verge, EYE_YAW_MAX_RAD), pitch_c)
-        return np.concatenate([left, right]).astype(np.float32)
+        left = _eye_rotvec_floats(max(yaw_c - verge, -EYE_YAW_MAX_RAD), pitch_c)  # the left eye is at +x
+        right = _eye_rotvec_floats(min(yaw_c + verge, EYE_YAW_MAX_RAD), pitch_c)
+        return np.array(left + right, np.float32)
 
 
 def face_arrays(
