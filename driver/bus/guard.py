@@ -6,23 +6,38 @@ the process itself. A process that is killed outright cannot; the servos' own pr
 decide what happens: a Dynamixel's Bus Watchdog stops it *at its last goal with torque on*
 (stiff), an MIT motor's CAN timeout disables it (limp). The guard closes that gap for torque:
 
-- ``Guard.start(targets)`` spawns ``python -m speechact.driver.bus.guard`` with one line of JSON
-  on its stdin (the buses: kind, port/baud or interface/channel, the servo/motor ids) and keeps
+- ``Guard.start(targets)`` spawns a Python running this file (see the end) with one line of JSON
+  on its stdin (the buses: kind, port/baud, interface/channel or url, the ids) and keeps
   the write end of that pipe. The guard ignores SIGINT and SIGTERM (a Ctrl-C or a service stop
   reaches the whole process group: the stream handles it, and the guard must outlive it).
 - ``Guard.release()`` after the stream's own shutdown: writes ``done``; the guard exits quietly.
+- ``Guard.fire()``: the stream's own torque-off could not be sent (its link is gone, the device
+  may still be there): writes ``fire``; the guard acts at once, its own way (below).
 - If the pipe reaches end-of-file without ``done``, the streaming process is gone: the guard
   opens each port (the dead process's handle is closed by the kernel), sends torque-off --
   Dynamixel, Feetech: a broadcast write of Torque Enable = 0 and one write per id, repeated; MIT CAN: the
-  exit-mode frame to every motor, repeated -- prints one line per bus on stderr and exits 1.
+  exit-mode frame to every motor, repeated; Reachy Mini: over the daemon's HTTP API (below) --
+  prints one line per bus on stderr and exits 1.
 
-It cannot bring the robot to neutral (no trajectory is safe without knowing where the servos
-are): with torque off the joints go limp where they are, like a normal shutdown's last step.
+For servo buses it cannot bring the robot to neutral (no trajectory is safe without knowing
+where the servos are): with torque off the joints go limp where they are, like a normal
+shutdown's last step. Reachy Mini's daemon knows where the head is and plans its own moves, so
+there the guard (standard library only: ``urllib``) reads ``/api/state/full``; if the motors are
+on, asks for a minimum-jerk ``/api/move/goto`` to the init pose (the normal shutdown's neutral)
+lasting long enough that no axis exceeds its ease speed (at most ``ease['max_s']``, never faster
+than the axes' limits), waits for it (bounded); then ``/api/motors/set_mode/disabled`` until
+``/api/motors/status`` says ``disabled`` (bounded, repeated). Every request has a timeout.
+
+The guard runs this file (the parent's own copy, whatever ``speechact`` the interpreter has
+installed) through ``runpy`` from ``-c``: its folder does not go on ``sys.path`` (it would shadow
+modules), as with ``-m``.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import select
 import signal
 import subprocess
@@ -33,12 +48,22 @@ from dataclasses import asdict, dataclass
 OPEN_RETRY_S = 2.0  # the dead process's port handle may take a moment to be released
 ROUNDS = 3
 READY = "ready"
+FIRE = "fire"
+HTTP_TIMEOUT_S = 1.0  # one request to the Reachy Mini daemon
+CONFIRM_S = 1.5  # per round: how long to wait for the daemon's "disabled"
+MINJERK_PEAK = 1.875  # a minimum-jerk move's peak speed over its mean speed
+SERIAL_KINDS = ("dynamixel", "feetech")
+REACHY = "reachy-mini"
+RUN_FILE = "import runpy, sys; runpy.run_path(sys.argv[1], run_name='__main__')"
 
 
 @dataclass(frozen=True)
 class GuardTarget:
-    """One bus for the guard: ``kind`` "dynamixel" / "feetech" (port, baud; Feetech: ``series``)
-    or "can" (interface, channel)."""
+    """One bus for the guard: ``kind`` "dynamixel" / "feetech" (port, baud; Feetech: ``series``),
+    "can" (interface, channel) or "reachy-mini" (``url`` of the daemon, ``http://HOST:PORT``; no
+    ids; ``ease``: {"m_s", "head_rad_s", "body_rad_s", "antenna_rad_s"} ease speeds,
+    {"..._max"} the limits' speeds, "antennas" [right, left] neutral rad, "max_s" the longest ease;
+    None: no ease, motors off at once)."""
 
     kind: str
     ids: tuple[int, ...]
@@ -48,6 +73,8 @@ class GuardTarget:
     channel: str | None = None
     bitrate: int | None = None
     series: str | None = None
+    url: str | None = None
+    ease: dict | None = None
 
 
 class Guard:
@@ -60,7 +87,7 @@ class Guard:
     @classmethod
     def start(cls, targets: list[GuardTarget], *, timeout_s: float = 10.0) -> Guard:
         """Spawn the guard and wait until it has imported the bus libraries and is watching."""
-        cmd = [sys.executable, "-m", "speechact.driver.bus.guard"]
+        cmd = [sys.executable, "-c", RUN_FILE, os.path.abspath(__file__)]
         proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,
@@ -97,6 +124,27 @@ class Guard:
             self.proc.wait(timeout=5)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
+
+    def fire(self, timeout_s: float = 15.0) -> int | None:
+        """The stream could not turn the robot off itself but lives on: let the guard do it now
+        (``fire`` then end of file); waits for it (bounded). Returns its exit status (1 once
+        it acted), None if it did not finish in time (it goes on on its own)."""
+        if self.released:
+            return self.proc.returncode
+        self.released = True
+        try:
+            assert self.proc.stdin is not None
+            self.proc.stdin.write(f"{FIRE}\n")
+            self.proc.stdin.close()
+        except (BrokenPipeError, OSError, ValueError):
+            pass
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+        finally:
+            if self.proc.stdout is not None:
+                self.proc.stdout.close()
 
 
 # ------------------------------------------------------------------ the guard process
@@ -192,38 +240,139 @@ def _can_torque_off(t: dict) -> tuple[int, list[int]]:
     return sent, sorted(replied)
 
 
+# Reachy Mini: its daemon's HTTP API (reachy_mini/daemon/app/routers/{state,move,motors}.py).
+def _http(url: str, method: str = "GET", body: dict | None = None):
+    import urllib.request
+
+    data = json.dumps(body).encode() if body is not None else None
+    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(req, timeout=HTTP_TIMEOUT_S) as r:
+        return json.loads(r.read() or b"null")
+
+
+def reachy_ease_s(state: dict, ease: dict) -> float:
+    """How long the guard's move from ``state`` (``/api/state/full``, head pose as x y z roll
+    pitch yaw) to the init pose lasts: no axis above its ease speed at the minimum-jerk peak,
+    at most ``ease["max_s"]`` unless the axes' own speed limits need longer."""
+    pose = state.get("head_pose") or {}
+    xyz = max(abs(float(pose.get(k, 0.0))) for k in ("x", "y", "z"))
+    rpy = max(abs(float(pose.get(k, 0.0))) for k in ("roll", "pitch", "yaw"))
+    body = abs(float(state.get("body_yaw") or 0.0))
+    right, left = (float(a) for a in (state.get("antennas_position") or ease["antennas"]))
+    n_r, n_l = ease["antennas"]
+    # the API's docs name the order both ways ([right, left] and (left, right)): the larger
+    ant = max(abs(right - n_r), abs(left - n_l), abs(right - n_l), abs(left - n_r))
+    dist = {"m_s": xyz, "head_rad_s": rpy, "body_rad_s": body, "antenna_rad_s": ant}
+    slow = max(MINJERK_PEAK * d / ease[k] for k, d in dist.items())
+    fast = max(MINJERK_PEAK * d / ease[k + "_max"] for k, d in dist.items())
+    return float(max(min(slow, ease["max_s"]), fast, 0.2))
+
+
+def _reachy_torque_off(t: dict) -> tuple[int, list[int], str]:
+    """Ease to the init pose if the motors are on (bounded), then motors off until the daemon's
+    status confirms; returns (rounds sent, [1] if confirmed else [], what was done)."""
+    base = t["url"].rstrip("/")
+    state, deadline = None, time.monotonic() + OPEN_RETRY_S
+    while state is None:
+        try:
+            state = _http(base + "/api/state/full?with_control_mode=true&with_head_pose=true")
+        except (OSError, ValueError):
+            if time.monotonic() > deadline:
+                return 0, [], "the daemon does not answer"
+            time.sleep(0.1)
+    done = "motors were already off" if state.get("control_mode") == "disabled" else "not eased"
+    if t.get("ease") and state.get("control_mode") == "enabled":
+        try:
+            duration = reachy_ease_s(state, t["ease"])
+            if math.isfinite(duration):
+                move = {"head_pose": {"x": 0, "y": 0, "z": 0, "roll": 0, "pitch": 0, "yaw": 0},
+                        "antennas": list(t["ease"]["antennas"]), "body_yaw": 0.0,
+                        "duration": duration, "interpolation": "minjerk"}  # fmt: skip
+                uuid = (_http(base + "/api/move/goto", "POST", move) or {}).get("uuid")
+                end = time.monotonic() + duration + 1.0
+                while time.monotonic() < end:
+                    time.sleep(0.1)
+                    running = [m.get("uuid") for m in _http(base + "/api/move/running") or []]
+                    if uuid not in running:
+                        break
+                done = f"eased to the init pose in {duration:.1f} s"
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            done = f"not eased ({type(e).__name__})"
+    sent = 0
+    for _ in range(ROUNDS):
+        try:
+            _http(base + "/api/motors/set_mode/disabled", "POST")
+            sent += 1
+        except (OSError, ValueError):
+            time.sleep(0.2)
+            continue
+        end = time.monotonic() + CONFIRM_S
+        while time.monotonic() < end:
+            try:
+                if (_http(base + "/api/motors/status") or {}).get("mode") == "disabled":
+                    return sent, [1], done
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.1)
+    return sent, [], done
+
+
 def _serve() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     targets = json.loads(sys.stdin.readline() or "[]")
     # Import everything the emergency path needs now, while nothing is urgent.
-    import can  # noqa: F401
-    import dynamixel_sdk  # noqa: F401
-    import scservo_sdk  # noqa: F401
+    kinds = {t["kind"] for t in targets}
+    if "can" in kinds:
+        import can  # noqa: F401
+    if "dynamixel" in kinds:
+        import dynamixel_sdk  # noqa: F401
+    if "feetech" in kinds:
+        import scservo_sdk  # noqa: F401
+    if REACHY in kinds:
+        import urllib.request  # noqa: F401
 
     print(READY, flush=True)
     sys.stdout.close()
+    why = "the stream process died"
     for line in sys.stdin:
         if line.strip() == "done":
             return 0
-    # End of file without "done": the streaming process is gone.
+        if line.strip() == FIRE:
+            why = "the stream could not turn the robot off itself"
+            break
+    # End of file without "done" (the streaming process is gone), or "fire".
     for t in targets:
-        serial = t["kind"] in ("dynamixel", "feetech")
-        where = t["port"] if serial else f"{t['interface']}:{t['channel']}"
+        serial = t["kind"] in SERIAL_KINDS
+        if t["kind"] == REACHY:
+            where = f"reachy-mini daemon at {t['url']}"
+        else:
+            where = t["port"] if serial else f"{t['interface']}:{t['channel']}"
         fns = {"dynamixel": _dynamixel_torque_off, "feetech": _feetech_torque_off}
         fn = fns.get(t["kind"], _can_torque_off)
+        detail = ""
         try:
-            sent, confirmed = fn(t)
+            if t["kind"] == REACHY:
+                sent, confirmed, detail = _reachy_torque_off(t)
+            else:
+                sent, confirmed = fn(t)
         except Exception as e:  # one bus failing must not stop the others
             sent, confirmed = 0, []
             print(f"speechact guard: {where}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
-        if not sent:
+        if t["kind"] == REACHY:
+            if not sent:
+                what = f"motors off could NOT be sent ({detail or 'no answer'}): the motors may still be ON"
+            elif confirmed:
+                what = f"{detail}; motors off, confirmed by the daemon"
+            else:
+                what = f"{detail}; motors off sent {sent} times, NOT confirmed: check the robot"
+        elif not sent:
             what = "could not open the port: torque is still ON"
         elif serial:
             what = f"torque off sent to ids {t['ids']} ({len(confirmed)} confirmed)"
         else:
             what = f"exit-MIT-mode sent to ids {t['ids']} ({len(confirmed)} replied)"
-        print(f"speechact guard: the stream process died; {where}: {what}", file=sys.stderr, flush=True)
+        print(f"speechact guard: {why}; {where}: {what}", file=sys.stderr, flush=True)
     return 1
 
 

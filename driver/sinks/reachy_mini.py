@@ -25,8 +25,13 @@ Without argparse (tests)::
     sink.close()
     sink.stats()   # bus_writes, bus_hz, clamped, clamps, limit_violations, faults, latency_ms, status
 
-What it cannot do: if this process is killed (SIGKILL), the daemon keeps the last target with the
-motors on (there is no bus watchdog on the SDK's link); stop the daemon or call ``disable_motors``.
+If this process is killed outright (SIGKILL, the OOM killer), the daemon would keep the last
+target with the motors on: the SDK's link has no watchdog. So ``open()`` first starts the bus
+guard (``driver.bus.guard``, a second process; ``guard=False`` / ``--no-guard``: none): when this
+process dies without releasing it, the guard eases the head to the init pose through the daemon's
+HTTP API and turns the motors off there (confirmed from ``/api/motors/status``). ``close()``
+releases it after its own shutdown, or fires it when its own motors-off could not be sent (the
+SDK link lost, the daemon perhaps still there).
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ import numpy as np
 
 from speechact.driver.bus.base import Bus, BusDisconnected, BusError
 from speechact.driver.bus.control import BusController
+from speechact.driver.bus.guard import Guard, GuardTarget
 from speechact.driver.stream import SinkFailed
 from speechact.model.errors import InputError
 from speechact.model.frame import MotionFrame
@@ -48,6 +54,7 @@ from speechact.retarget_robot.reachy_mini import (
     ReachyMiniMapper,
     axes_from_state,
     command_pose,
+    neutral,
 )
 
 DEFAULT_HOST = "localhost"
@@ -55,6 +62,8 @@ DEFAULT_PORT = 8000  # the daemon's FastAPI port (``reachy-mini-daemon --fastapi
 CONTROL_HZ = 50.0  # the daemon's own control loop runs at 50 Hz (mockup backend: control_frequency)
 CONNECT_TIMEOUT_S = 5.0
 TORQUE_CONFIRM_TIMEOUT_S = 3.0  # the daemon publishes its status about once a second
+GUARD_EASE_MAX_S = 5.0  # the guard's ease to the init pose lasts at most this (unless limits need more)
+GUARD_FIRE_TIMEOUT_S = 20.0  # how long close() waits for a fired guard (its own steps are bounded)
 INSTALL_HINT = (
     "the Reachy Mini SDK is not installed: pip install 'speechact[reachy]' (on Debian/Ubuntu first "
     "apt install python3-gi gir1.2-gst-plugins-base-1.0 and use a venv made with "
@@ -87,6 +96,13 @@ class ReachyMiniBus(Bus):
 
     kind = "reachy-mini"
     joint_names = AXES
+    # the controller's message when motors-off could not be sent (driver.bus.control)
+    torque_off_unsent_text = (
+        "motors off could NOT be sent (the link to the daemon is lost): a daemon that still runs "
+        "holds the last target with the motors on, one that died leaves them holding their last "
+        "position; turn them off from the daemon (its dashboard, or `curl -X POST "
+        "http://HOST:PORT/api/motors/set_mode/disabled`) or cut the robot's power"
+    )
 
     def __init__(
         self,
@@ -205,6 +221,26 @@ class ReachyMiniBus(Bus):
         return "daemon link lost" if self._lost else None
 
 
+def guard_target(host: str, port: int) -> GuardTarget:
+    """What the bus guard needs to turn the motors off after this process is gone: the daemon's
+    HTTP address and the ease to the init pose at the normal shutdown's speeds."""
+    frac = SAFETY.ease_speed_fraction
+    v = {a.name: a.max_velocity_rad_s for a in LIMITS}
+    speeds = {
+        "m_s": min(v["head_x_cm"], v["head_y_cm"], v["head_z_cm"]) / 100.0,
+        "head_rad_s": min(v["head_roll_rad"], v["head_pitch_rad"], v["head_yaw_rad"]),
+        "body_rad_s": v["body_yaw_rad"],
+        "antenna_rad_s": min(v["right_antenna_rad"], v["left_antenna_rad"]),
+    }
+    ease = {k: x * frac for k, x in speeds.items()}
+    ease.update({k + "_max": x for k, x in speeds.items()})
+    n = neutral()
+    ease["antennas"] = [float(n[AXES.index("right_antenna_rad")]), float(n[AXES.index("left_antenna_rad")])]
+    ease["max_s"] = GUARD_EASE_MAX_S
+    url_host = f"[{host}]" if ":" in host else host
+    return GuardTarget("reachy-mini", (), url=f"http://{url_host}:{port}", ease=ease)
+
+
 def _sdk_client(host: str, port: int, timeout_s: float):
     try:
         from reachy_mini import ReachyMini
@@ -230,7 +266,8 @@ def _pct_ms(values: list[float]) -> dict:
 
 
 class ReachyMiniSink:
-    """Reachy Mini as a stream sink (see the module docstring). Pass ``bus`` to inject one."""
+    """Reachy Mini as a stream sink (see the module docstring). Pass ``bus`` to inject one (then
+    no guard: it only reaches a real daemon); ``guard=False``: no bus guard (``--no-guard``)."""
 
     def __init__(
         self,
@@ -241,6 +278,7 @@ class ReachyMiniSink:
         control_hz: float = CONTROL_HZ,
         name: str = "robot",
         clock=time.monotonic,
+        guard: bool = True,
     ) -> None:
         self.name = name
         self.robot = None  # no servo description (the viewer draws none)
@@ -257,18 +295,36 @@ class ReachyMiniSink:
         self.close_error: str | None = None
         self._opened = False
         self._closed = False
+        self._guard_target = guard_target(host, port) if guard and bus is None else None
+        self.guard: Guard | None = None
 
     def open(self) -> None:
-        """Connect to the daemon, read the present pose, motors on, start the control thread."""
+        """Start the bus guard, connect to the daemon, read the present pose, motors on, start
+        the control thread."""
         if self._opened:
             return
+        if self._guard_target is not None:
+            self.guard = Guard.start([self._guard_target])
         ctrl = BusController(self.bus, LIMITS, SAFETY, self.control_hz, name="reachy-mini", clock=self._clock)
         try:
             ctrl.start()
         except BusError as e:
+            self._end_guard(ctrl)
             raise InputError(f"--robot reachy-mini: {e}") from None
+        # any other exception (Ctrl-C at start-up): the bus's close() turns the motors off, and
+        # the guard stays armed until this process ends (it finds them off, or turns them off)
         self.controller = ctrl
         self._opened = True
+
+    def _end_guard(self, ctrl: BusController) -> None:
+        """Release the guard when the motors are off; fire it when our motors-off failed."""
+        g, self.guard = self.guard, None
+        if g is None:
+            return
+        if ctrl.torque_off_ok or not ctrl.started:
+            g.release()
+        else:
+            g.fire(GUARD_FIRE_TIMEOUT_S)
 
     def write(self, frame: MotionFrame) -> None:
         """Map the frame (about 0.1 ms) and queue it for the control thread; never blocks."""
@@ -297,9 +353,11 @@ class ReachyMiniSink:
             return
         c.stop()
         if not c.join(SAFETY.shutdown_timeout_s + c.settle_s + TORQUE_CONFIRM_TIMEOUT_S + 3.0):
-            self.close_error = "reachy-mini: control thread did not stop"
-        elif c.error:
-            self.close_error = f"reachy-mini: {c.error}"
+            self.close_error = "reachy-mini: control thread did not stop"  # the guard stays armed
+        else:
+            if c.error:
+                self.close_error = f"reachy-mini: {c.error}"
+            self._end_guard(c)
         if self.close_error:
             raise BusError(self.close_error)
 

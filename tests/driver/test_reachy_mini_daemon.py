@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -372,6 +373,12 @@ def test_daemon_gone_mid_stream_stops_the_stream_with_a_message(tmp_path):
         d.stop()
     assert p.returncode == 1, err[-3000:]
     assert "reachy-mini" in err and ("lost" in err.lower() or "connect" in err.lower()), err[-3000:]
+    # the message is the daemon's, not the servo buses' (Bus Watchdog / motor timeout) ...
+    assert "motors off could NOT be sent (the link to the daemon is lost)" in err, err[-3000:]
+    assert "Watchdog" not in err and "motor timeout" not in err, err[-3000:]
+    # ... and the guard was fired (the daemon may be elsewhere and alive): it says it got no answer
+    assert "speechact guard: the stream could not turn the robot off itself" in err, err[-3000:]
+    assert "the daemon does not answer" in err, err[-3000:]
 
 
 def test_watchdog_eases_to_neutral_with_motors_on_when_frames_stop(daemon):
@@ -422,3 +429,96 @@ def test_close_turns_the_motors_off_when_open_was_cut_short(daemon):
     assert on == "enabled"
     assert out.strip() == "CLOSED True ()"
     assert daemon.motors() == "disabled"
+
+
+def _read_to_eof(f, timeout_s: float) -> str:
+    """Everything until end of file (the guard, which shares the stream's stderr, exited), or
+    what came within ``timeout_s``."""
+    out, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([f], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            break
+        chunk = os.read(f.fileno(), 65536)
+        if not chunk:
+            break
+        out.append(chunk)
+    return b"".join(out).decode(errors="replace")
+
+
+def _kill_mid_stream(daemon: Daemon, tmp_path: Path, *extra: str) -> tuple[subprocess.Popen, float]:
+    """Start a stream, wait until it drives the head with the motors on, SIGKILL it; returns the
+    killed process (its stderr still open: the guard shares it) and when it was killed."""
+    start = daemon.present()
+    p = subprocess.Popen(
+        _stream(daemon.port, tmp_path, *extra),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and p.poll() is None:
+        if np.abs(daemon.present() - start).max() > 0.1 and daemon.motors() == "enabled":
+            break
+        time.sleep(0.05)
+    assert p.poll() is None and daemon.motors() == "enabled", p.communicate()[1][-3000:]
+    time.sleep(0.5)  # mid-take: the head is away from neutral
+    p.kill()  # SIGKILL: no finally, no signal handler, nothing of the stream's own shutdown runs
+    killed = time.monotonic()
+    p.wait(10)
+    return p, killed
+
+
+def test_sigkill_mid_stream_the_guard_eases_to_neutral_and_turns_the_motors_off(daemon, tmp_path):
+    """The bus guard (a second process) sees the stream die, and over the daemon's HTTP API eases
+    the head to the init pose and turns the motors off, within a bound read from outside."""
+    from speechact.driver.bus import guard
+    from speechact.driver.sinks import reachy_mini as sink
+
+    # the guard's own bounds (an ease of at most GUARD_EASE_MAX_S: the take stays inside
+    # MAP_RANGE, whose longest ease at the limits' speeds is shorter), + 5 s for a loaded host
+    bound_s = sink.GUARD_EASE_MAX_S + 1.0 + guard.ROUNDS * (guard.HTTP_TIMEOUT_S + guard.CONFIRM_S) + 5.0
+    obs = Observer(daemon.port)
+    obs.start()
+    p = None
+    try:
+        p, killed = _kill_mid_stream(daemon, tmp_path)
+        moved = daemon.present()
+        off_at = None
+        while time.monotonic() < killed + bound_s:
+            if daemon.motors() == "disabled":
+                off_at = time.monotonic()
+                break
+            time.sleep(0.05)
+        err = _read_to_eof(p.stderr, bound_s)  # end of file once the guard has exited too
+    finally:
+        if p is not None:
+            p.stderr.close()
+    t, q = obs.finish()
+    assert off_at is not None, f"motors still {daemon.motors()} {bound_s:.1f} s after the kill: {err[-2000:]}"
+    assert np.abs(moved - NEUTRAL).max() > 0.05  # it was away from neutral when killed ...
+    _at_neutral(daemon)  # ... and the guard brought it back before letting go
+    _check_targets(t, q)  # the guard's ease too: inside the limits, no jump
+    url = f"reachy-mini daemon at http://127.0.0.1:{daemon.port}"
+    assert f"speechact guard: the stream process died; {url}: eased to the init pose in" in err, err[-2000:]
+    assert "motors off, confirmed by the daemon" in err, err[-2000:]
+
+
+def test_sigkill_with_no_guard_leaves_the_motors_on(daemon, tmp_path):
+    """What the guard is for: with ``--no-guard`` a killed stream leaves the motors on."""
+    p = None
+    try:
+        p, _ = _kill_mid_stream(daemon, tmp_path, "--no-guard")
+        time.sleep(3.0)
+        mode = daemon.motors()
+        err = _read_to_eof(p.stderr, 10.0)
+    finally:
+        if p is not None:
+            p.stderr.close()
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{daemon.port}/api/motors/set_mode/disabled", method="POST"
+        )
+        urllib.request.urlopen(req, timeout=5).close()  # leave the shared daemon with motors off
+    assert mode == "enabled"
+    assert "speechact guard" not in err
