@@ -124,7 +124,7 @@ def from_args(args) -> list:
             raise InputError("--bus/--bus-faults/--calibration do not apply to --robot reachy-mini")
         from speechact.driver.sinks.reachy_mini import ReachyMiniSink, parse_host
 
-        return [ReachyMiniSink(*parse_host(reachy_host))]
+        return [ReachyMiniSink(*parse_host(reachy_host), guard=not getattr(args, "no_guard", False))]
     if reachy_host:
         raise InputError("--reachy-host needs --robot reachy-mini")
     if not robot_path:
