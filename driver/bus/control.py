@@ -290,8 +290,8 @@ class BusController:
                         f"torque off sent to every servo but NOT confirmed by {what} ({len(miss)} of "
                         f"{len(self.names)}): check that they are limp, or cut their power"
                     )
-                else:
-                    msg = (
+                else:  # the bus may say what the servos do then (default: our servo buses)
+                    msg = getattr(bus, "torque_off_unsent_text", None) or (
                         "torque off could NOT be sent (the port is gone): the servos hold their last "
                         "goal (the Bus Watchdog / motor timeout stopped them); cut their power"
                     )
