@@ -2,8 +2,9 @@
 
 The messages (hello, frames in JSON or binary, the client's format request) are defined in
 ``speechact.driver.sinks.avatar_protocol``; this module is the server that speaks them, with the
-address and origin rules of ``ws_access`` and the plain-HTTP routes of ``ws_http``. Connect to
-``ws://HOST:PORT/`` (or ``/ws``).
+address and origin rules of ``ws_access``, the plain-HTTP routes of ``ws_http``, the per-client
+queues and fan-out of ``ws_clients``, the loop thread of ``ws_loop`` and the capped log lines of
+``ws_log``. Connect to ``ws://HOST:PORT/`` (or ``/ws``).
 
 - Origin: browsers send the page's origin with the upgrade request, and any page the user has
   open may try to connect. Accepted by default: no ``Origin`` (non-browser clients) and the
@@ -28,16 +29,11 @@ frame to the server's event loop; encoding happens there, once per format per fr
 from __future__ import annotations
 
 import asyncio
-import hmac
 import json
 import logging
-import socket
 import sys
-import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from urllib.parse import parse_qs
 
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
@@ -71,12 +67,17 @@ from speechact.driver.sinks.ws_access import (
     DEFAULT_HOST,
     LOOPBACK_ORIGIN_RE,
     ORIGIN_RE,
+    Refusal,
+    check_upgrade,
     is_loopback_host,
     normalize_origin,
     origin_filter,
     parse_endpoint,
 )
+from speechact.driver.sinks.ws_clients import CLIENT_SNDBUF_BYTES, ClientSet
 from speechact.driver.sinks.ws_http import HttpRoutes
+from speechact.driver.sinks.ws_log import MAX_CLIENT_LOG_LINES, ClientLog, OneLineLog
+from speechact.driver.sinks.ws_loop import LoopThread, StartTimeout
 from speechact.model.body.skeleton import Skeleton, default_skeleton
 from speechact.model.errors import InputError
 from speechact.model.frame import MotionFrame
@@ -90,16 +91,19 @@ __all__ = [
     "BINARY_FLOATS",
     "BINARY_HEADER",
     "BINARY_MAGIC",
+    "CLIENT_SNDBUF_BYTES",
     "DEFAULT_HOST",
     "FORMATS",
     "JSON_DECIMALS",
     "LOOPBACK_ORIGIN_RE",
     "MAX_CLIENT_LOG_LINES",
     "MAX_CLIENT_MESSAGE_BYTES",
+    "ORIGIN_RE",
     "SCHEMA",
     "SCHEMA_VERSION",
     "WebSocketSink",
     "binary_layout",
+    "check_upgrade",
     "decode_binary_frame",
     "encode_binary_frame",
     "encode_json_frame",
@@ -108,53 +112,16 @@ __all__ = [
     "origin_filter",
     "parse_client_message",
     "parse_endpoint",
+    "short_value",
 ]
 
-# The kernel send buffer per client: with the client queue and websockets' write buffer this
-# bounds how stale a slow client's stream can get before frames are dropped.
-CLIENT_SNDBUF_BYTES = 64 * 1024
+# websockets' write buffer per client: with the client queue and the kernel send buffer
+# (CLIENT_SNDBUF_BYTES) this bounds how stale a slow client's stream can get before drops.
 WRITE_LIMIT_BYTES = 32 * 1024
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
 CLOSE_TIMEOUT_S = 1.0
 FLUSH_TIMEOUT_S = 1.0
-# Log lines about misbehaving clients (bad messages, refused origins) stop after this many, so
-# that a page reconnecting in a loop cannot flood the operator's terminal; stats keep counting.
-MAX_CLIENT_LOG_LINES = 20
-
-
-class _OneLineLog(logging.LoggerAdapter):
-    """websockets' logger, minus tracebacks: an exception becomes ``: Type: message`` on one line."""
-
-    def process(self, msg, kwargs):
-        exc = kwargs.pop("exc_info", None)
-        if exc:
-            e = sys.exc_info()[1] if exc is True else (exc[1] if isinstance(exc, tuple) else exc)
-            if e is not None:
-                msg = f"{msg}: {type(e).__name__}: {str(e)[:200]}"
-        return msg, kwargs
-
-
-@dataclass(eq=False)
-class _Client:
-    ws: ServerConnection
-    peer: str
-    fmt: str
-    queue: asyncio.Queue
-    sent: int = 0
-    dropped: int = 0
-    sender: asyncio.Task | None = field(default=None, repr=False)
-
-    def offer(self, message) -> bool:
-        """Queue ``message``; if the queue is full drop the oldest one. False if one was dropped."""
-        dropped = False
-        if self.queue.full():
-            self.queue.get_nowait()
-            self.queue.task_done()
-            self.dropped += 1
-            dropped = True
-        self.queue.put_nowait(message)
-        return not dropped
 
 
 class WebSocketSink:
@@ -194,8 +161,7 @@ class WebSocketSink:
         option: str | None = None,
         announce=sys.stderr,
     ):
-        if client_queue_frames < 1:
-            raise ValueError(f"client_queue_frames must be >= 1, got {client_queue_frames}")
+        self._clients = ClientSet(client_queue_frames)  # ValueError unless >= 1
         if token is not None and not token:
             raise InputError("--ws-token: the token must not be empty")
         self.name = name
@@ -203,22 +169,17 @@ class WebSocketSink:
         self.origins = origin_filter(allowed_origins)
         self.host, self._port_requested = host, int(port)
         self.token = token
+        self._log = ClientLog(name, announce)
         self._http = HttpRoutes(static_dir, generated, on_error=self._http_error)
         self.static_dir = self._http.static_dir
         self.robot_sinks = tuple(robot_sinks)
         self.skeleton = skeleton
         self.client_queue_frames = client_queue_frames
         self.max_clients = max_clients
-        self.announce = announce
         self.port: int | None = None
         self._bound_hosts: list[str] = []
         self.bound_address: tuple | None = None  # (host, port) the socket is bound to, after open
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._start_error: BaseException | None = None
-        self._stop: asyncio.Event | None = None
-        self._clients: set[_Client] = set()
+        self._server = LoopThread(f"{name}-server")
         self._hello_base: dict | None = None
         # counters (written by the loop thread, read by anyone)
         self.frames_in = 0
@@ -229,14 +190,19 @@ class WebSocketSink:
         self.closed_bad_input = 0
         self.rejected_origin = 0
         self.client_errors = 0
-        self._log_lines = 0
-        self._origins_logged: set = set()
         self.unsent_at_close = 0
         self.frames_not_finite = 0
-        self._sent_gone = 0
-        self._dropped_gone = 0
 
     # -- Sink protocol -----------------------------------------------------------------------
+
+    @property
+    def announce(self):
+        """Where ``open`` prints the URL and client problems are logged (None: silent)."""
+        return self._log.stream
+
+    @announce.setter
+    def announce(self, stream) -> None:
+        self._log.stream = stream
 
     @property
     def http_served(self) -> int:
@@ -265,18 +231,13 @@ class WebSocketSink:
             [s.name for s in self.robot_sinks],
             robot_models(self.robot_sinks),
         )
-        self._thread = threading.Thread(target=self._thread_main, name=f"{self.name}-server", daemon=False)
-        self._thread.start()
-        if not self._ready.wait(START_TIMEOUT_S):
-            self._request_stop()
-            self._thread.join(STOP_TIMEOUT_S)
-            raise InputError(
-                f"{self.option} {self.host}:{self._port_requested}: server did not start in time"
-            )
-        if self._start_error is not None:
-            self._thread.join(STOP_TIMEOUT_S)
-            e = self._start_error
-            raise InputError(f"{self.option} {self.host}:{self._port_requested}: cannot listen ({e})") from e
+        where = f"{self.option} {self.host}:{self._port_requested}"
+        try:
+            self._server.start(self._serve, START_TIMEOUT_S, STOP_TIMEOUT_S)
+        except StartTimeout:
+            raise InputError(f"{where}: server did not start in time") from None
+        except Exception as e:
+            raise InputError(f"{where}: cannot listen ({e})") from e
         exposed = sorted({a for a in self._bound_hosts if not is_loopback_host(a)})
         if exposed and self.token is None and self.announce is not None:
             print(
@@ -298,8 +259,7 @@ class WebSocketSink:
     def write(self, frame: MotionFrame) -> None:
         """Hand ``frame`` to the server thread; never blocks on clients."""
         self.frames_in += 1
-        loop = self._loop
-        if loop is None or not self._clients:
+        if not self._server.running or not self._clients:
             return
         robots = None
         if self.robot_sinks:
@@ -307,26 +267,21 @@ class WebSocketSink:
             for s in self.robot_sinks:
                 cmd = s.last_command_rad()
                 robots[s.name] = None if cmd is None else dict(cmd)
-        try:
-            loop.call_soon_threadsafe(self._fanout, frame, robots)
-        except RuntimeError:  # loop already closed: the sink is shutting down
-            self.frames_lost_closed += 1
+        if not self._server.call_soon(self._fanout, frame, robots):
+            self.frames_lost_closed += 1  # the loop is gone: the sink is shutting down
 
     def close(self) -> None:
-        """Stop the server (clients get up to FLUSH_TIMEOUT_S for queued frames); idempotent."""
-        if self._thread is None:
-            return
-        self._request_stop()
-        self._thread.join(STOP_TIMEOUT_S)
-        if self._thread.is_alive():
+        """Stop the server (clients get up to FLUSH_TIMEOUT_S for queued frames); idempotent.
+
+        Raises ``RuntimeError`` when the server thread does not stop within STOP_TIMEOUT_S.
+        """
+        if not self._server.stop(STOP_TIMEOUT_S):
             raise RuntimeError(f"{self.name}: server thread did not stop within {STOP_TIMEOUT_S} s")
-        self._thread = None
 
     def stats(self) -> dict:
         """Counters: clients, frames in, messages sent, drops, refusals, HTTP requests."""
-        clients = list(self._clients)
-        sent = self._sent_gone + sum(c.sent for c in clients)
-        dropped = self._dropped_gone + sum(c.dropped for c in clients)
+        clients = self._clients.snapshot()
+        dropped = self._clients.dropped()
         return {
             "url": None
             if self.port is None
@@ -334,7 +289,7 @@ class WebSocketSink:
             "clients": len(clients),
             "clients_total": self.clients_total,
             "frames_in": self.frames_in,
-            "messages_sent": sent,
+            "messages_sent": self._clients.sent(),
             "frames_dropped": dropped,
             "client_dropped": [c.dropped for c in clients],
             "rejected_token": self.rejected_token,
@@ -350,101 +305,52 @@ class WebSocketSink:
 
     # -- server thread -------------------------------------------------------------------------
 
-    def _request_stop(self) -> None:
-        loop, stop = self._loop, self._stop
-        if loop is not None and stop is not None:
-            try:
-                loop.call_soon_threadsafe(stop.set)
-            except RuntimeError:
-                pass
-
-    def _thread_main(self) -> None:
-        loop = asyncio.new_event_loop()
-        try:
-            loop.run_until_complete(self._serve())
-        except BaseException as e:  # surface start-up failures to open()
-            if not self._ready.is_set():
-                self._start_error = e
-        finally:
-            self._ready.set()
-            self._loop = None
-            loop.run_until_complete(loop.shutdown_asyncgens())
-            loop.run_until_complete(loop.shutdown_default_executor())
-            loop.close()
-
-    async def _serve(self) -> None:
-        self._stop = asyncio.Event()
-        self._loop = asyncio.get_running_loop()
-        try:
-            server = await serve(
-                self._handler,
-                self.host,
-                self._port_requested,
-                compression=None,  # encode once, send the same bytes to every client
-                process_request=self._process_request,
-                process_response=self._process_response,
-                origins=self.origins,
-                logger=_OneLineLog(logging.getLogger("websockets.server"), {}),
-                max_size=MAX_CLIENT_MESSAGE_BYTES,
-                write_limit=WRITE_LIMIT_BYTES,
-                close_timeout=CLOSE_TIMEOUT_S,
-                ping_interval=20,
-                ping_timeout=20,
-            )
-        except OSError as e:
-            self._start_error = e
-            self._ready.set()
-            return
+    async def _serve(self, stop: asyncio.Event, ready) -> None:
+        server = await serve(
+            self._handler,
+            self.host,
+            self._port_requested,
+            compression=None,  # encode once, send the same bytes to every client
+            process_request=self._process_request,
+            process_response=self._process_response,
+            origins=self.origins,
+            logger=OneLineLog(logging.getLogger("websockets.server"), {}),
+            max_size=MAX_CLIENT_MESSAGE_BYTES,
+            write_limit=WRITE_LIMIT_BYTES,
+            close_timeout=CLOSE_TIMEOUT_S,
+            ping_interval=20,
+            ping_timeout=20,
+        )  # an OSError (address in use, ...) reaches open() through LoopThread.start
         self.bound_address = tuple(server.sockets[0].getsockname()[:2])
         self._bound_hosts = [s.getsockname()[0] for s in server.sockets]
         self.port = self.bound_address[1]
-        self._ready.set()
+        ready()
         try:
-            await self._stop.wait()
-            await self._drain()
+            await stop.wait()
+            # Give clients up to FLUSH_TIMEOUT_S to receive what is queued (the stream's last frames).
+            self.unsent_at_close = await self._clients.drain(FLUSH_TIMEOUT_S)
         finally:
             server.close(close_connections=True)
             try:
                 await asyncio.wait_for(server.wait_closed(), 2 * CLOSE_TIMEOUT_S)
             except (TimeoutError, asyncio.TimeoutError):
-                for c in list(self._clients):  # clients that never read: drop the TCP connection
-                    c.ws.transport.abort()
+                self._clients.abort()  # clients that never read: drop the TCP connection
                 await asyncio.wait_for(server.wait_closed(), CLOSE_TIMEOUT_S)
 
-    async def _drain(self) -> None:
-        """Give clients up to FLUSH_TIMEOUT_S to receive what is queued (the stream's last frames)."""
-        waits = [c.queue.join() for c in self._clients]
-        if waits:
-            try:
-                await asyncio.wait_for(asyncio.gather(*waits), FLUSH_TIMEOUT_S)
-            except (TimeoutError, asyncio.TimeoutError):
-                pass
-        self.unsent_at_close = sum(c.queue.qsize() for c in self._clients)
-
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
-        path, _, query = request.path.partition("?")
-        params = parse_qs(query)
-        upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
-        if not upgrade:
+        if "websocket" not in request.headers.get("Upgrade", "").lower():
+            path = request.path.partition("?")[0]
             return self._http.respond(connection, path)  # None: websockets answers 426 Upgrade Required
-        if path not in ("/", "/ws"):
-            self.rejected_other += 1
-            return connection.respond(404, f"no WebSocket at {path}; use / or /ws\n")
-        if self.token is not None:
-            given = params.get("token", [""])[0]
-            auth = request.headers.get("Authorization", "")
-            if not given and auth.lower().startswith("bearer "):
-                given = auth[7:].strip()
-            if not hmac.compare_digest(given.encode(), self.token.encode()):
+        auth = request.headers.get("Authorization", "")
+        fmt = check_upgrade(
+            request.path, auth, token=self.token, clients=len(self._clients), max_clients=self.max_clients
+        )
+        if isinstance(fmt, Refusal):
+            if fmt.status == 401:
                 self.rejected_token += 1
-                return connection.respond(401, "missing or wrong token\n")
-        fmt = params.get("format", ["json"])[0]
-        if fmt not in FORMATS:
-            self.rejected_other += 1
-            return connection.respond(400, f"format={fmt!r}: expected one of {', '.join(FORMATS)}\n")
-        if len(self._clients) >= self.max_clients:
-            self.rejected_other += 1
-            return connection.respond(503, f"too many clients (max {self.max_clients})\n")
+            else:
+                self.rejected_other += 1
+            return connection.respond(fmt.status, fmt.text)
         connection.speechact_format = fmt
         return None
 
@@ -452,29 +358,8 @@ class WebSocketSink:
         # websockets' origin check answers 403 before our handler exists: count and log it here.
         if response.status_code == 403:
             self.rejected_origin += 1
-            origin = request.headers.get("Origin")
-            if origin not in self._origins_logged and len(self._origins_logged) < MAX_CLIENT_LOG_LINES:
-                self._origins_logged.add(origin)
-                named = origin if origin and ORIGIN_RE.fullmatch(origin.lower()) else "ORIGIN"
-                self._log(
-                    f"refused a connection from origin {short_value(origin)} (HTTP 403); "
-                    f"--ws-allow-origin {named} would accept it"
-                )
+            self._log.refused_origin(request.headers.get("Origin"))
         return None
-
-    def _log(self, line: str) -> None:
-        """One line on the log stream, until MAX_CLIENT_LOG_LINES; then one line saying so."""
-        if self.announce is None:
-            return
-        self._log_lines += 1
-        if self._log_lines <= MAX_CLIENT_LOG_LINES:
-            print(f"{self.name}: {line}", file=self.announce, flush=True)
-        elif self._log_lines == MAX_CLIENT_LOG_LINES + 1:
-            print(
-                f"{self.name}: further client problems are only counted in the stats",
-                file=self.announce,
-                flush=True,
-            )
 
     def _http_error(self, line: str) -> None:
         """A generated HTTP route failed: count it with the client errors and log it."""
@@ -485,23 +370,11 @@ class WebSocketSink:
         return json.dumps({**self._hello_base, "format": fmt}, separators=(",", ":"))
 
     async def _handler(self, ws: ServerConnection) -> None:
-        sock = ws.transport.get_extra_info("socket")
-        if sock is not None:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF_BYTES)
-        peer = ws.remote_address
-        client = _Client(
-            ws=ws,
-            peer="?" if not peer else f"{peer[0]}:{peer[1]}",
-            fmt=getattr(ws, "speechact_format", "json"),
-            queue=asyncio.Queue(self.client_queue_frames),
-        )
-        # Join the fan-out before the hello goes out: every frame written after the client has
-        # seen the hello reaches it. Frames queued meanwhile wait for the sender, after the hello.
-        self._clients.add(client)
+        client = self._clients.join(ws, getattr(ws, "speechact_format", "json"))
         self.clients_total += 1
         try:
             await ws.send(self._hello(client.fmt))
-            client.sender = asyncio.create_task(self._send_loop(client))
+            self._clients.start_sending(client)
             async for message in ws:
                 try:
                     client.fmt = parse_client_message(message)
@@ -521,24 +394,7 @@ class WebSocketSink:
             self._log(f"dropped client {client.peer}: {type(e).__name__}: {str(e)[:200]}")
             await ws.close(1011, "internal error")
         finally:
-            self._clients.discard(client)
-            if client.sender is not None:
-                client.sender.cancel()
-                await asyncio.gather(client.sender, return_exceptions=True)
-            self._sent_gone += client.sent
-            self._dropped_gone += client.dropped
-
-    async def _send_loop(self, client: _Client) -> None:
-        try:
-            while True:
-                message = await client.queue.get()
-                try:
-                    await client.ws.send(message)
-                    client.sent += 1
-                finally:
-                    client.queue.task_done()
-        except ConnectionClosed:
-            pass
+            await self._clients.leave(client)
 
     def _fanout(self, frame: MotionFrame, robots: dict | None) -> None:
         if not self._clients:
@@ -549,14 +405,4 @@ class WebSocketSink:
         if not all(np.isfinite(a).all() for a in (frame.poses, frame.trans, frame.expressions, joints)):
             self.frames_not_finite += 1  # NaN/inf is not JSON; skip the frame rather than break clients
             return
-        encoded: dict[str, str | bytes] = {}
-        for c in self._clients:
-            m = encoded.get(c.fmt)
-            if m is None:
-                m = (
-                    encode_json_frame(frame, joints, robots)
-                    if c.fmt == "json"
-                    else encode_binary_frame(frame, joints)
-                )
-                encoded[c.fmt] = m
-            c.offer(m)
+        self._clients.broadcast(frame, joints, robots)

@@ -2,15 +2,20 @@
 
 Pure functions (no websockets import): ``parse_endpoint`` reads ``HOST:PORT`` options (also
 used by the VMC sink), ``origin_filter`` builds the ``origins`` list websockets checks before
-the upgrade, ``is_loopback_host`` decides whether listening without a token needs a warning.
+the upgrade, ``is_loopback_host`` decides whether listening without a token needs a warning,
+``check_upgrade`` decides an upgrade request (path, token, format, client limit).
 """
 
 from __future__ import annotations
 
+import hmac
 import ipaddress
 import re
 from collections.abc import Sequence
+from typing import NamedTuple
+from urllib.parse import parse_qs
 
+from speechact.driver.sinks.avatar_protocol import FORMATS
 from speechact.model.errors import InputError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -84,3 +89,37 @@ def is_loopback_host(host: str) -> bool:
         return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
     except ValueError:
         return False
+
+
+class Refusal(NamedTuple):
+    """An upgrade request refused: the HTTP status and the one-line body that says why."""
+
+    status: int
+    text: str
+
+
+def check_upgrade(
+    target: str, authorization: str, *, token: str | None, clients: int, max_clients: int
+) -> str | Refusal:
+    """The wire format an upgrade request to ``target`` (path and query) asks for, or a refusal.
+
+    Refused: a path other than ``/`` or ``/ws`` (404), a missing or wrong token when ``token`` is
+    set (401; given as ``?token=`` or ``authorization`` ``Bearer ...``, compared in constant
+    time), a ``format=`` not in ``FORMATS`` (400), ``clients`` already at ``max_clients`` (503).
+    """
+    path, _, query = target.partition("?")
+    params = parse_qs(query)
+    if path not in ("/", "/ws"):
+        return Refusal(404, f"no WebSocket at {path}; use / or /ws\n")
+    if token is not None:
+        given = params.get("token", [""])[0]
+        if not given and authorization.lower().startswith("bearer "):
+            given = authorization[7:].strip()
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            return Refusal(401, "missing or wrong token\n")
+    fmt = params.get("format", ["json"])[0]
+    if fmt not in FORMATS:
+        return Refusal(400, f"format={fmt!r}: expected one of {', '.join(FORMATS)}\n")
+    if clients >= max_clients:
+        return Refusal(503, f"too many clients (max {max_clients})\n")
+    return fmt
