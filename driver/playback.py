@@ -27,7 +27,10 @@ output-underflow flags: the device ran dry), ``late_blocks``/``late_s``, ``resyn
 ``output_latency_ms`` (DAC time - callback time, percentiles), ``stream_latency_ms`` (the
 latency PortAudio reports for the stream) and ``delay_error_ms``: per output buffer, the DAC
 time PortAudio gives minus the time the timeline wanted (what the playback itself can see of
-its error; a recording of the output measures the rest, see tests/driver/test_playback.py).
+its error; a recording of the output measures the rest, see tests/driver/test_playback.py);
+``placement_error_ms``: per pushed block, where the contiguous timeline put it minus its own due
+time (positive: the sound later than the frames due with it; within ``RESYNC_S`` by
+construction, a few ms with a live microphone: tests/driver/test_live_monitor.py).
 
 Nothing here imports torch; sounddevice is imported at ``open()``.
 """
@@ -130,6 +133,7 @@ class Playback:
         self._pa_clock = PaClock()
         self._off_run = 0  # consecutive callbacks whose DAC time is off by more than DRIFT_S
         self._error = _Recent()
+        self._placement = _Recent()  # per push: where the timeline put the block - its due time
         self._stream_latency_s: float | None = None
         self._closed = False
 
@@ -201,6 +205,7 @@ class Playback:
                 self._t0 = first_due
                 self._next_in = 0
             want = round((first_due - self._t0) * rate)
+            self._placement.add((self._next_in - want) / rate)
             if abs(want - self._next_in) > RESYNC_S * rate:
                 self.resyncs += 1
                 self._next_in = want
@@ -347,6 +352,7 @@ class Playback:
             "dac_timestamps": self.dac_time_used > 0,
             "delay_error_ms": err,
             "delay_abs_error_ms": abs_err,
+            "placement_error_ms": self._placement.percentiles_ms(),
             "pushed_s": self.pushed_s,
             "played_s": self.played / rate,
             "silence_s": self.silence / rate,
