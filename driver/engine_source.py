@@ -119,6 +119,8 @@ class EngineSource:
         }
 
     def stats(self) -> dict:
+        """``summary()`` with the audio source's and the engine's stats and the status line's
+        part (audio seconds, RTF, p50 latency, speech probability)."""
         s = self.summary()
         lat = s["latency_ms"]["p50"]
         status = f"audio {s['audio_s']:.1f}s"

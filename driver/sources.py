@@ -28,6 +28,8 @@ class MotionFileSource:
         self._sent = 0
 
     def frames(self) -> Iterator[list[MotionFrame]]:
+        """Yield one frame per batch, frame n at n/30 s after the first (``realtime``), with
+        ``origin_s`` the clock when it was handed out."""
         m = self.motion
         t0 = self._clock()
         for i in range(m["poses"].shape[0]):
@@ -60,9 +62,10 @@ class MotionFileSource:
         return out
 
     def close(self) -> None:
-        pass
+        """Nothing to release: the file was read whole by the constructor."""
 
     def stats(self) -> dict:
+        """``kind``, ``path`` and the number of ``frames`` handed out."""
         return {"kind": "motion-file", "path": str(self.path), "frames": self._sent}
 
 

@@ -40,18 +40,48 @@ class Sink(Protocol):
 
     name: str
 
-    def open(self) -> None: ...
-    def write(self, frame: MotionFrame) -> None: ...
-    def close(self) -> None: ...
-    def stats(self) -> dict: ...
+    def open(self) -> None:
+        """Acquire what the sink needs (a port, a file, a bus), once, before the first ``write``.
+
+        Raises ``InputError`` (one line naming the option and value) when it cannot; a sink whose
+        ``open`` raised is not closed.
+        """
+
+    def write(self, frame: MotionFrame) -> None:
+        """Take the next frame, in stream order, from the stream loop's thread (or, for a sink
+        released by a ``SyncSession``, from its release thread at ``frame.due_s``).
+
+        Must return quickly: queue and drop rather than block. Raises ``SinkFailed`` when the
+        sink can no longer do its job (the stream then stops with exit status 1).
+        """
+
+    def close(self) -> None:
+        """Release everything, once, in reverse opening order, however the stream ended (robot
+        sinks ease to neutral and turn torque off here). An exception is reported as a close
+        error and makes the exit status 1; the other sinks are still closed.
+        """
+
+    def stats(self) -> dict:
+        """Counters as a JSON-able dict, also after ``close``; optional keys: ``status`` (this
+        sink's part of the status line), ``summary`` (headline numbers lifted to the top of the
+        stats JSON unless the loop has them) and ``top_level`` (lifted, taking precedence).
+        """
 
 
 class FrameSource(Protocol):
     """Where frames come from: yields lists of frames as they become available."""
 
-    def frames(self) -> Iterator[list[MotionFrame]]: ...
-    def close(self) -> None: ...
-    def stats(self) -> dict: ...
+    def frames(self) -> Iterator[list[MotionFrame]]:
+        """Yield batches of frames in time order as they become available, paced by the source
+        (a file in real time unless ``--fast``); a batch may be empty. Ends with the input."""
+
+    def close(self) -> None:
+        """Release the input (device, file, engine); called once after the loop, also when
+        ``frames`` was not exhausted."""
+
+    def stats(self) -> dict:
+        """Counters as a JSON-able dict, with the optional ``status`` and ``summary`` keys of
+        ``Sink.stats``."""
 
 
 LOG_EVERY_S = 5.0  # status line period when stderr is not a terminal (a log file, a service)
@@ -129,6 +159,7 @@ def sigterm_raises():
 
 
 def percentiles_ms(values_s: list[float]) -> dict:
+    """``{"p50", "p99", "max"}`` of ``values_s`` (seconds) in milliseconds; None each when empty."""
     if not values_s:
         return {"p50": None, "p99": None, "max": None}
     a = np.asarray(values_s) * 1e3

@@ -95,6 +95,8 @@ class PlaybackDelay:
     margin_s: float | None = None
 
     def as_dict(self) -> dict:
+        """The parts in milliseconds (``playback_delay_ms``, ``algorithmic_ms``, ``block_ms``,
+        ``margin_ms``; None where L was given) and ``given``: True for ``--delay-ms``."""
         ms = {k: None if v is None else 1e3 * v for k, v in vars(self).items()}
         return {
             "playback_delay_ms": ms["delay_s"],
@@ -146,6 +148,9 @@ class AudioClock:
         self.max_excess_s = 0.0  # how late the latest-arriving block was against the envelope
 
     def observe(self, position_s: float, arrival_s: float) -> None:
+        """Take one block: ``position_s`` the stream time of its end, ``arrival_s`` when it
+        arrived (``time.monotonic()`` seconds). The offset follows the earliest arrivals of the
+        last ``window_s``: down at once, up by at most ``slew`` s per s of stream time."""
         v = float(arrival_s) - float(position_s)
         env = self._env
         while env and env[-1][1] >= v:
@@ -165,9 +170,11 @@ class AudioClock:
 
     @property
     def offset_s(self) -> float | None:
+        """Wall time minus stream time, in seconds (None before the first block)."""
         return self._offset
 
     def wall_s(self, t_s: float) -> float | None:
+        """The ``time.monotonic()`` time of stream time ``t_s`` (None before the first block)."""
         return None if self._offset is None else self._offset + float(t_s)
 
 
@@ -183,6 +190,8 @@ class AudioTap:
         self._samples = 0
 
     def blocks(self) -> Iterator[tuple[np.ndarray, float]]:
+        """The wrapped source's ``(block, arrival_s)`` pairs, unchanged, each observed by the
+        clock and pushed to the player (if any) before it is yielded."""
         clock = self.session.clock
         for block, arrival in self.audio.blocks():
             self._samples += block.shape[0]
@@ -194,9 +203,11 @@ class AudioTap:
             yield block, arrival
 
     def close(self) -> None:
+        """Close the wrapped source."""
         self.audio.close()
 
     def stats(self) -> dict:
+        """The wrapped source's stats."""
         return self.audio.stats()
 
     def __getattr__(self, name):  # device names, block size, ...: the wrapped source's
@@ -237,10 +248,14 @@ class Releaser:
         self._late_s: deque = deque(maxlen=100_000)  # put - due, late frames
 
     def start(self) -> None:
+        """Start the release thread (non-daemon, named ``release``); ``stop`` ends it."""
         self._thread = threading.Thread(target=self._run, name="release", daemon=False)
         self._thread.start()
 
     def put(self, frame: MotionFrame) -> None:
+        """Queue ``frame`` for release at ``frame.due_s`` (at once, counted late, when that has
+        passed or is None). Never blocks; a full queue drops its oldest frame (``dropped``).
+        Thread-safe."""
         now = self._clock()
         late = frame.due_s is None or now > frame.due_s
         with self._cond:
@@ -317,6 +332,8 @@ class Releaser:
             self.released += 1
 
     def stats(self) -> dict:
+        """Counters, and p50/p99/max in milliseconds of how late frames came in (``late_ms``)
+        and of release time minus due time for the others (``release_jitter_ms``). Thread-safe."""
         with self._cond:
             jitter, late = list(self._jitter_s), list(self._late_s)
         return {
@@ -384,6 +401,8 @@ class SyncSession:
         return messages
 
     def stamp(self, frame: MotionFrame) -> MotionFrame:
+        """``frame`` with ``due_s`` = the wall time of its ``t_s`` + L; unchanged (and counted
+        in ``unstamped``) before the audio clock has seen a block."""
         wall = self.clock.wall_s(frame.t_s)
         if wall is None:
             self.unstamped += 1
@@ -408,6 +427,8 @@ class SyncSession:
         return errors
 
     def stats(self) -> dict:
+        """L and its parts, the clock's offset and worst block excess, the release thread's
+        and the player's stats (a player's stats error is reported, never raised)."""
         out = {**self.delay.as_dict(), "unstamped": self.unstamped}
         out["clock_offset_s"] = self.clock.offset_s
         out["max_block_excess_ms"] = 1e3 * self.clock.max_excess_s
@@ -421,6 +442,7 @@ class SyncSession:
         return out
 
     def status(self) -> str:
+        """The status line's part: L in milliseconds and the late frames so far."""
         line = f"L {1e3 * self.delay_s:.0f}ms"
         if self.releaser is not None:
             line += f" late {self.releaser.late_frames}"

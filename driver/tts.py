@@ -332,6 +332,8 @@ class SpeechSource:
         self._stop.set()
 
     def stats(self) -> dict:
+        """Lines spoken, seconds of speech and of audio handed out (silence included), the
+        synthesis time per line in milliseconds (p50, max) and the last lines with their times."""
         synth = np.asarray(self.synth_s) * 1e3
         return {
             "kind": "tts",

@@ -44,10 +44,12 @@ examples:
 
 
 def bundled_speech() -> Path:
+    """The bundled public-domain speech clip (a LibriVox reading, 16 kHz wav)."""
     return Path(str(resources.files("speechact.driver") / "assets" / "speech" / DEMO_SPEECH))
 
 
 def bundled_robot() -> Path:
+    """The bundled example robot description (14 Dynamixel servos, upper body)."""
     return Path(str(resources.files("speechact.config") / "robots" / DEMO_ROBOT))
 
 
@@ -63,6 +65,7 @@ def _free(port: int) -> bool:
 
 
 def register(sub) -> None:
+    """Add the ``demo`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "demo",
         help="run the bundled model on a bundled speech clip, driving a simulated robot and the live viewer",
@@ -94,6 +97,8 @@ def _fmt(v, unit="", digits=1) -> str:
 
 
 def summary_lines(stats: dict, record: Path) -> list[str]:
+    """The end-of-demo summary from ``run_stream``'s stats: audio and frames, compute, latency,
+    the robot bus, sync and the recording, one line each (``-`` for a number not measured)."""
     lat = stats.get("latency_ms") or {}
     step = stats.get("step_ms") or {}
     faults = stats.get("faults") or {}
@@ -145,6 +150,8 @@ def sync_line(stats: dict) -> str:
 
 
 def run(args) -> int:
+    """``speechact demo``: the exit status as for ``stream``. Raises ``InputError`` for bad
+    options, a bad ``--audio`` or a viewer port that cannot be opened."""
     from speechact.driver.audio import open_audio_source
     from speechact.driver.engine_source import EngineSource
     from speechact.driver.sinks.recorder import NpzRecorder

@@ -22,6 +22,7 @@ examples:
 
 
 def register(sub) -> None:
+    """Add the ``devices`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "devices",
         help="list audio input and output devices",
@@ -78,6 +79,7 @@ def _table(kind: str, rows: list[dict]) -> list[str]:
 
 
 def run(args) -> int:
+    """``speechact devices``: print the table (or ``--json``); 1 when PortAudio finds no device."""
     found = list_devices()
     none = not found["input"] and not found["output"]
     if args.json:

@@ -61,6 +61,7 @@ examples:
 
 
 def register(sub) -> None:
+    """Add the ``eval`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "eval",
         help="evaluate generated motion: FID_k, BeatAlign, Div-in, Div-out, LD, LVD",
@@ -308,6 +309,8 @@ def _check_eval_extra() -> None:
 
 
 def run(args) -> int:
+    """``speechact eval``: score, print the table, write the report and plots; 0 when done.
+    Raises ``InputError`` for a bad combination of options, missing files or a missing extra."""
     from speechact.model import evaluate
     from speechact.model.fileio import atomic_write_json
 

@@ -31,6 +31,7 @@ examples:
 
 
 def register(sub) -> None:
+    """Add the ``export`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "export",
         help="export a trained checkpoint to ONNX streaming graphs",
@@ -61,6 +62,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    """``speechact export``: export, check and put the model directory in place, print the sizes;
+    0 when done. Raises ``InputError`` for bad options or checkpoints that do not belong together."""
     from speechact.model.errors import InputError
     from speechact.model.export import export_model
     from speechact.model.runtime import CodeHold, hold_override

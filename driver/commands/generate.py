@@ -38,6 +38,7 @@ examples (with the bundled model; add --model DIR for one you exported or traine
 
 
 def register(sub) -> None:
+    """Add the ``generate`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "generate",
         help="turn a whole audio file into SMPL-X motion (BEAT2-layout .npz or .bvh)",
@@ -64,6 +65,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    """``speechact generate``: write the motion of ``AUDIO`` to ``-o``; 0 when written. Raises
+    ``InputError`` for a bad output name, audio file or model (nothing is left behind)."""
     import soundfile as sf
 
     from speechact.driver.audio import FileAudioSource

@@ -33,6 +33,7 @@ examples:
 
 
 def register(sub) -> None:
+    """Add the ``say`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "say",
         help="speak TEXT (or lines from stdin) and move to it, in sync",
@@ -146,6 +147,8 @@ def build(args):
 
 
 def run(args) -> int:
+    """``speechact say``: speak, stream and play at a constant latency; the exit status as for
+    ``stream``. Raises ``InputError`` for bad options, a missing voice or model."""
     from speechact.driver.commands.stream import stream_engine
 
     source, sinks, avatars = build(args)

@@ -25,6 +25,7 @@ sync with the avatar).
 
 
 def register(sub) -> None:
+    """Add the ``stream`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "stream",
         help="stream live audio (or a recording) to robots and avatars",
@@ -64,6 +65,8 @@ def register(sub) -> None:
 
 
 def build_source(args):
+    """The frame source: a ``MotionFileSource`` for ``--motion``, else an ``EngineSource`` over
+    ``--audio`` (which loads the model). Raises ``InputError`` for a bad file, device or model."""
     if args.motion:
         from speechact.driver.sources import MotionFileSource
 
@@ -148,6 +151,8 @@ def finish(args, sinks: list, stats: dict) -> int:
 
 
 def run(args) -> int:
+    """``speechact stream``: the exit status (``stream.exit_status``; 1 also when ``--record``
+    got no frame). Raises ``InputError`` for bad options (the CLI prints it, status 2)."""
     check_pacing(args)
     if args.threads < 1:
         raise InputError(f"--threads must be >= 1, got {args.threads}")

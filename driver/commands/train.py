@@ -32,6 +32,7 @@ see config/train/*.yaml and config/model/*.yaml.
 
 
 def register(sub) -> None:
+    """Add the ``train`` subcommand to ``sub`` (argparse subparsers); its ``func`` is ``run``."""
     p = sub.add_parser(
         "train",
         help="train the VQ-VAE, the translator or the face generator on BEAT2",
@@ -70,6 +71,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    """``speechact train STAGE``: train one stage and write its checkpoint; 0 when done. Raises
+    ``InputError`` for a bad data folder or config, or (translator) a missing or mismatched
+    VQ-VAE checkpoint."""
     from speechact.model.train import train_stage
 
     train_stage(

@@ -38,6 +38,7 @@ avatar examples:
 
 
 def add_arguments(p) -> None:
+    """Add the avatar options (``--ws*``, ``--vmc*``, ``--viewer``) to parser ``p`` as one group."""
     g = p.add_argument_group(
         "avatar",
         "Stream to virtual avatars. The WebSocket protocol (hello, JSON or binary frames) is "

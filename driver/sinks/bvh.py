@@ -179,6 +179,8 @@ class BvhRecorder(FrameRecorder):
     kind = "bvh"
 
     def assemble(self, tmp: Path, staging: Staging) -> None:
+        """Write the BVH at ``tmp`` for the body shape ``betas``. Raises ``InputError`` naming the
+        first frame whose poses or translation is NaN/inf (BVH has no way to write it)."""
         skeleton = default_skeleton(self.betas)
         blocks = self._checked_blocks(staging)
         with open(tmp, "w", encoding="ascii", newline="\n") as f:

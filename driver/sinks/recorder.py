@@ -3,9 +3,10 @@
 Memory stays flat however long the stream: ``write`` copies each frame into a block of
 ``BLOCK_FRAMES`` rows, and every full block is appended to raw little-endian float32 files in a
 hidden staging folder beside the target (``.NAME.XXXX.staging/poses.f32``, ``trans.f32``,
-``expressions.f32``, and the optional face tracks ``OPTIONAL``). ``close`` builds the final file from those, block by block (the .npz
-members are streamed into the zip; the BVH rows are converted a block at a time), in a
-temporary file that is renamed over the target only when it is complete.
+``expressions.f32``, and the optional face tracks ``OPTIONAL``). ``close`` builds the final
+file from those, block by block (the .npz members are streamed into the zip; the BVH rows are
+converted a block at a time), in a temporary file that is renamed over the target only when it
+is complete.
 
 A stream that did not end normally (the stream loop calls ``mark_incomplete(reason)`` on an
 error, Ctrl-C or SIGTERM) never touches the target: what it got is kept as
@@ -103,6 +104,8 @@ class Staging:
         self.blocks_written = 0
 
     def add(self, frame: MotionFrame) -> None:
+        """Copy ``frame``'s arrays into the block (a missing optional track as NaN rows); a full
+        block is appended to the files. Raises ``OSError`` when the disk write fails."""
         i = self.filled
         self._block["poses"][i] = frame.poses
         self._block["trans"][i] = frame.trans
@@ -128,10 +131,12 @@ class Staging:
             self.blocks_written += 1
 
     def close_files(self) -> None:
+        """Close the raw files (after ``flush``), so that ``rows`` reads everything added."""
         for f in self._files.values():
             f.close()
 
     def file(self, name: str) -> Path:
+        """The raw float32 file of array ``name`` (a key of ``dims``)."""
         return self.dir / f"{name}.f32"
 
     def rows(self, name: str) -> Iterator[np.ndarray]:
@@ -193,6 +198,7 @@ class FrameRecorder:
         self._staging = Staging(self.path.parent, self.path.name, self.block_frames)
 
     def write(self, frame: MotionFrame) -> None:
+        """Stage ``frame`` (in memory; to disk a block at a time). Called after ``open`` only."""
         self._staging.add(frame)
         self._frames += 1
 
@@ -250,6 +256,8 @@ class FrameRecorder:
         print(f"recording incomplete ({self.incomplete}): {what}; {target}", file=self._out or sys.stderr)
 
     def stats(self) -> dict:
+        """The target path, frames recorded, the file written (None before ``close`` or without
+        frames) and whether it is the partial file."""
         n = self._frames
         return {
             "path": str(self.path),
@@ -289,4 +297,5 @@ class NpzRecorder(FrameRecorder):
     """``--record OUT.npz``: the BEAT2 layout (the keys and dtypes of ``save_beat2_npz``)."""
 
     def assemble(self, tmp: Path, staging: Staging) -> None:
+        """Write the .npz at ``tmp`` (see ``write_beat2_npz_from_staging``)."""
         write_beat2_npz_from_staging(tmp, staging, self.betas)

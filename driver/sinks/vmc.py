@@ -242,6 +242,8 @@ class VmcSink:
         self.last_error: str | None = None
 
     def open(self) -> None:
+        """Resolve the receiver, open the UDP socket and start the sender thread (non-daemon,
+        ``vmc-sender``). Raises ``InputError`` when the address cannot be resolved or opened."""
         if self.skeleton is None:
             self.skeleton = default_skeleton()
         self._rest_local_unity = smplx_to_unity_position(self.skeleton.offsets_m)
@@ -255,6 +257,8 @@ class VmcSink:
         self._thread.start()
 
     def write(self, frame: MotionFrame) -> None:
+        """Keep ``frame`` as the latest for the sender thread; never blocks on the network. The
+        thread sends the latest frame at ``rate_hz``, again when no newer one came (keep-alive)."""
         with self._lock:
             self._latest = frame
             self._latest_seq += 1
@@ -262,6 +266,8 @@ class VmcSink:
         self._new.set()
 
     def close(self) -> None:
+        """Stop the sender thread and close the socket; idempotent. Raises ``RuntimeError`` when
+        the thread does not stop within STOP_TIMEOUT_S."""
         if self._thread is not None:
             self._stop.set()
             self._new.set()
@@ -275,6 +281,8 @@ class VmcSink:
             self._client = None
 
     def stats(self) -> dict:
+        """Frames in, distinct frames sent, keep-alive repeats, datagrams, send errors (a full
+        socket buffer or an OS error; the frame is skipped, never retried) and the last error."""
         return {
             "target": f"{self.host}:{self.port}",
             "rate_hz": self.rate_hz,
