@@ -221,6 +221,34 @@ def test_batched_windows_give_exactly_the_per_block_probabilities(backend, speec
     assert many.shape == (40,) and 0.0 <= many.min() and many.max() <= 1.0
 
 
+def test_the_specialised_graphs_give_the_shipped_graphs_probabilities(backend, speech):
+    """With onnx installed the backend splits Silero's graph (encoder over all windows of a call,
+    then the LSTM stepping through them): on real speech, for batches of 1 to more than
+    SPECIALISED_MAX_BATCH windows, exactly the probabilities and states of the shipped graph
+    called once per window."""
+    pytest.importorskip("onnx")
+    assert backend.specialised  # the check at start passed on this CPU
+    shipped = vad.SileroOnnxBackend(specialise=False)
+    assert not shipped.specialised
+    n = vad.SPECIALISED_MAX_BATCH + 13
+    windows = speech[16_000 : 16_000 + n * 512].reshape(n, 512)
+    ref = np.array([shipped.process(w) for w in windows])
+    ref_state = shipped._state.copy()
+    for batch in (1, 2, 3, 4, 5, 7, vad.SPECIALISED_MAX_BATCH, n):
+        backend.reset()
+        got = np.concatenate([backend.process_many(windows[i : i + batch]) for i in range(0, n, batch)])
+        np.testing.assert_array_equal(got, ref)
+        np.testing.assert_array_equal(backend._state, ref_state)
+    backend.reset()  # single windows go through the same graphs
+    np.testing.assert_array_equal([backend.process(w) for w in windows[:5]], ref[:5])
+    # the whole stream, chunked as the engine and the live driver chunk it
+    x = speech[:48_000]
+    np.testing.assert_array_equal(
+        vad.speech_probabilities(x, backend),
+        vad.speech_probabilities(x, vad.SileroOnnxBackend(specialise=False)),
+    )
+
+
 def test_lag_keeps_the_probability_ready_for_the_causal_mfcc():
     """Causal MFCC frames complete at their motion frame's end, before the 512-sample window
     that covers it: the detector then reads its windows `lag` samples earlier (< 32 ms), the
