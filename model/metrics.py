@@ -475,6 +475,7 @@ class SmplxFaceLandmarks:
 
     @property
     def num_landmarks(self) -> int:
+        """L, the number of face landmarks ``landmarks`` returns."""
         return int(self._bary.shape[0])
 
     def landmarks(self, poses: np.ndarray, expressions: np.ndarray, betas: np.ndarray) -> np.ndarray:

@@ -124,6 +124,7 @@ class RetentionConfig:
         return (batch, self.layers, self.heads, self.head_dim + 1, self.value_head_dim + 1)
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict (saved in checkpoints; ``from_dict`` reads it back)."""
         return asdict(self)
 
     @classmethod
@@ -266,7 +267,7 @@ class MultiScaleRetention(nn.Module):
         q, k, v, g = self._project(x, cos, sin)
         k_aug, v_aug = _append_one(k), _append_one(v)  # (B, H, C, d+1), (B, H, C, d_v+1)
         idx = torch.arange(c_len, device=x.device)
-        lag = idx[:, None] - idx[None, :]
+        lag = idx[:, None] - idx[None, :]  # (C, C), i - j
         inner_decay = self._powers(lag.clamp(min=0), torch.float64) * (lag >= 0)  # (H, C, C)
         cross_decay = self._powers(idx + 1, x.dtype)  # (H, C): gamma^(j+1)
         inner = ((q @ k.transpose(-1, -2)) * inner_decay.to(x.dtype)) @ v_aug  # (B, H, C, d_v+1)
@@ -276,6 +277,7 @@ class MultiScaleRetention(nn.Module):
         # state after the chunk: gamma^C S + sum_i gamma^(C-1-i) k_i^T v_i
         weight = self._powers(c_len - 1 - idx, x.dtype).unsqueeze(-1)  # (H, C, 1)
         chunk_decay = self._powers(torch.tensor(c_len, device=x.device), x.dtype)  # (H,)
+        # (1, H, 1, 1) * (B, H, d+1, d_v+1) + (B, H, d+1, C) @ (B, H, C, d_v+1)
         new_state = chunk_decay.view(1, -1, 1, 1) * state + (k_aug * weight).transpose(-1, -2) @ v_aug
         return self._finish(g, o), new_state
 
@@ -313,13 +315,16 @@ class RetentionBlock(nn.Module):
         return y + self.dropout(self.ffn(self.norm2(y)))
 
     def forward(self, x, cos, sin):
+        """Parallel mode from a zero state: x (B, T, D), cos/sin (T, d/2) -> (B, T, D)."""
         return self._ffn(x + self.dropout(self.retention(self.norm1(x), cos, sin)))
 
     def forward_chunk(self, x, state, cos, sin):
+        """Chunkwise mode: x (B, C, D) after ``state`` (B, H, d + 1, d_v + 1) -> (B, C, D), state."""
         r, state = self.retention.forward_chunk(self.norm1(x), state, cos, sin)
         return self._ffn(x + self.dropout(r)), state
 
     def step(self, x, state, cos, sin):
+        """Recurrent mode, one position: x (B, D), state, cos/sin (B | 1, d/2) -> (B, D), state."""
         r, state = self.retention.step(self.norm1(x), state, cos, sin)
         return self._ffn(x + self.dropout(r)), state
 

@@ -147,6 +147,7 @@ class TranslatorConfig:
         return self.num_codes
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict, ``retention`` nested (saved in checkpoints)."""
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["retention"] = self.retention.to_dict()
         return out
@@ -389,14 +390,15 @@ class CausalAudioEncoder(nn.Module):
         return torch.zeros(batch, self.cache_size, device=device, dtype=dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, N * w_m, F) MFCC frames -> embeddings (B, N, dim), from a zero cache."""
         h = self.stack(F.silu(self.inp(x.transpose(1, 2))))  # (B, width, T)
         return self.pool(F.silu(h)).transpose(1, 2)  # (B, N, dim)
 
     def step(self, x: torch.Tensor, cache: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (B, n * w_m, F) -> (embeddings (B, n, dim), new cache)."""
         cursor = CacheCursor(cache, self.shapes)
-        h = self.stack.step(F.silu(self.inp.step(x.transpose(1, 2), cursor)), cursor)
-        return self.pool(F.silu(h)).transpose(1, 2), cursor.packed()
+        h = self.stack.step(F.silu(self.inp.step(x.transpose(1, 2), cursor)), cursor)  # (B, width, n * w_m)
+        return self.pool(F.silu(h)).transpose(1, 2), cursor.packed()  # (B, n, dim), (B, cache_size)
 
 
 class Translator(nn.Module):
@@ -474,6 +476,7 @@ class Translator(nn.Module):
                 return self.audio_enc(x), None
             return self.audio_enc.step(x, cache)
         b, t, _ = x.shape
+        # (B, N * w_m, F) -> (B, N, w_m * F): each window's frames flattened in time order
         return self.audio_proj(x.reshape(b, t // cfg.w_m, cfg.w_m * cfg.in_features)), cache
 
     def _embed(self, mfcc: torch.Tensor, speaker: torch.Tensor, prev_codes: torch.Tensor) -> torch.Tensor:
@@ -673,6 +676,7 @@ class TranslatorStep(nn.Module):
             self.input_names, self.output_names = self.CONV_INPUTS, self.CONV_OUTPUTS
 
     def forward(self, mfcc_window, speaker, prev_code, state, *rest):
+        """The graph's inputs in ``input_names`` order -> its outputs in ``output_names`` order."""
         if self.conv:
             enc_cache, cos, sin = rest
             logits, (state, enc_cache) = self.translator.step(

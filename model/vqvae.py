@@ -74,6 +74,7 @@ class VQVAEConfig:
             raise InputError("vqvae.beta and vqvae.dead_code_threshold must be >= 0")
 
     def to_dict(self) -> dict:
+        """The fields as a plain dict (saved in checkpoints; ``VQVAEConfig(**d)`` reads it back)."""
         return asdict(self)
 
     @property
@@ -101,7 +102,7 @@ class CacheCursor:
         off = 0
         for c, length in shapes:
             n = c * length
-            self._states.append(cache[:, off : off + n].reshape(cache.shape[0], c, length))
+            self._states.append(cache[:, off : off + n].reshape(cache.shape[0], c, length))  # (B, C_i, L_i)
             off += n
         if off != cache.shape[1]:
             raise InputError(f"cache has {cache.shape[1]} values per batch row, expected {off}")
@@ -110,14 +111,17 @@ class CacheCursor:
         self.new: list[torch.Tensor] = []
 
     def take(self) -> torch.Tensor:
+        """The next layer's state (B, C_i, L_i), in the order the layers step."""
         s = self._states[self._next]
         self._next += 1
         return s
 
     def put(self, state: torch.Tensor) -> None:
+        """Collect a layer's new state (B, C_i, L_i), flattened to (B, C_i * L_i)."""
         self.new.append(state.reshape(state.shape[0], -1))
 
     def packed(self) -> torch.Tensor:
+        """The new flat cache (B, S), in the same layout. RuntimeError unless every state was taken."""
         if self._next != len(self._states):
             raise RuntimeError(f"step used {self._next} of {len(self._states)} cached states")
         if not self.new:
@@ -135,6 +139,7 @@ class CausalConv1d(nn.Module):
         self.in_channels = cin
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, T) -> (B, C', T)
+        """The whole sequence at once, zero left padding (equal to ``step`` from a zero cache)."""
         return self.conv(F.pad(x, (self.context, 0)))
 
     def step(self, x: torch.Tensor, cursor: CacheCursor) -> torch.Tensor:
@@ -155,9 +160,11 @@ class CausalResBlock(nn.Module):
         self.conv2 = nn.Conv1d(ch, ch, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, T) -> (B, C, T), the whole sequence."""
         return x + self.conv2(_act(self.conv1(_act(x))))
 
     def step(self, x: torch.Tensor, cursor: CacheCursor) -> torch.Tensor:
+        """(B, C, n) -> (B, C, n), the next n steps, its conv's state through ``cursor``."""
         return x + self.conv2(_act(self.conv1.step(_act(x), cursor)))
 
 
@@ -169,11 +176,13 @@ class CausalStack(nn.Module):
         self.blocks = nn.ModuleList(CausalResBlock(ch, kernel, growth**i) for i in range(blocks))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, T) -> (B, C, T), the whole sequence."""
         for b in self.blocks:
             x = b(x)
         return x
 
     def step(self, x: torch.Tensor, cursor: CacheCursor) -> torch.Tensor:
+        """(B, C, n) -> (B, C, n), the next n steps, each block's state through ``cursor``."""
         for b in self.blocks:
             x = b.step(x, cursor)
         return x
@@ -214,6 +223,7 @@ class Encoder(nn.Module):
         self.out = nn.Conv1d(w, cfg.code_dim, k, padding=k // 2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, P*3, T) -> (B, D, T / w_m); T a multiple of w_m (each stage halves an even T)."""
         return self.out(_act(self.stages(_act(self.inp(x)))))
 
 
@@ -303,7 +313,7 @@ class Quantizer(nn.Module):
             "dead_codes": float((self.usage < self.cfg.dead_code_threshold).sum()),
         }
         zq = flat + (e - flat).detach()  # straight-through
-        return zq.reshape(b, n, d), codes.reshape(b, n), loss, stats
+        return zq.reshape(b, n, d), codes.reshape(b, n), loss, stats  # (B, N, D), (B, N)
 
     @torch.no_grad()
     def _update(self, flat: torch.Tensor, codes: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
@@ -415,12 +425,15 @@ class Decoder(nn.Module):
         return t - j + 1
 
     def forward(self, e: torch.Tensor) -> torch.Tensor:
+        """Code vectors (B, D, N) -> normalised points (B, P*3, N * w_m), all at once."""
         x = self.code_stack(_act(self.inp(e)))  # (B, W, N)
         for stage in self.stages:
             x = stage(x)  # (B, W, 2n)
         return self.out(_act(x))  # (B, P*3, N * w_m)
 
     def step(self, e: torch.Tensor, cursor: CacheCursor) -> torch.Tensor:
+        """The next n codes (B, D, n) -> their frames (B, P*3, n * w_m); the layers' states come
+        from and go to ``cursor`` (equal to ``forward`` over the whole sequence)."""
         x = self.code_stack.step(_act(self.inp.step(e, cursor)), cursor)
         for stage in self.stages:
             x = stage.step(x, cursor)
@@ -483,7 +496,7 @@ class VQVAE(nn.Module):
     def quantize(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Ground-truth code indices (B, N) and their code vectors (B, N, D), no training update."""
         z = self.encode(points)
-        codes = self.quantizer.nearest(z.reshape(-1, z.shape[-1])).reshape(z.shape[:2])
+        codes = self.quantizer.nearest(z.reshape(-1, z.shape[-1])).reshape(z.shape[:2])  # (B*N, D) -> (B, N)
         return codes, self.quantizer.embed(codes)
 
     def embed(self, codes: torch.Tensor) -> torch.Tensor:
@@ -493,7 +506,7 @@ class VQVAE(nn.Module):
     def _unnormalize(self, y: torch.Tensor) -> torch.Tensor:
         b, _, t = y.shape
         pts = y.transpose(1, 2) * self.point_std + self.point_mean  # (B, T, P*3)
-        return pts.reshape(b, t, self.cfg.num_points, 3)
+        return pts.reshape(b, t, self.cfg.num_points, 3)  # (B, T, P, 3)
 
     def decode(self, code_emb: torch.Tensor) -> torch.Tensor:
         """(B, N, D) code vectors -> (B, N * w_m, P, 3) points, causally."""

@@ -55,7 +55,8 @@ class BodyModel(Protocol):
         """(V, 3) vertices of the rest pose."""
 
     @property
-    def num_vertices(self) -> int: ...
+    def num_vertices(self) -> int:
+        """V, the number of surface vertices."""
 
 
 def _check_params(poses: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +112,10 @@ class MannequinBody:
         return m, m.forward_skeleton(**self._pose_dict(poses, trans))  # (T, 54, 4, 4)
 
     def joints(self, poses, trans, betas) -> np.ndarray:
+        """(T, 55, 3) joint positions in metres, SMPL-X order, from (T, 165) axis-angle ``poses``
+        and (T, 3) ``trans``; the eyes and jaw (not in mannequin's skeleton) at fixed offsets
+        from the head. ``betas``: the first 10 shape coefficients are used. ValueError on bad
+        shapes."""
         _, tf = self._transforms(poses, trans, betas)
         t = tf.shape[0]
         out = np.zeros((t, layout.NUM_JOINTS, 3))
@@ -122,6 +127,8 @@ class MannequinBody:
         return out
 
     def vertices(self, poses, trans, betas, indices=None) -> np.ndarray:
+        """(T, K, 3) skinned vertex positions in metres, K = ``len(indices)`` (default: all V);
+        only the requested vertices are skinned."""
         m, tf = self._transforms(poses, trans, betas)
         if indices is None:
             indices = np.arange(m.num_vertices)
@@ -136,12 +143,14 @@ class MannequinBody:
         return np.einsum("tkai,ka->tki", posed, w)
 
     def rest_vertices(self, betas=None) -> np.ndarray:
+        """(V, 3) vertices at zero pose and translation (hands at their mean pose)."""
         z = np.zeros((1, layout.POSE_DIM))
         # rest pose with hands at their mean pose, like BEAT2's zero hand parameters
         return self.vertices(z, np.zeros((1, 3)), np.zeros(10) if betas is None else betas)[0]
 
     @property
     def num_vertices(self) -> int:
+        """V of the mannequin mesh (about 24k)."""
         return self._model(np.zeros(10)).num_vertices
 
 
@@ -188,21 +197,27 @@ class SmplxFileBody:
         )
 
     def joints(self, poses, trans, betas) -> np.ndarray:
+        """(T, 55, 3) joint positions in metres, SMPL-X order (expression left at zero: it moves
+        no joint). ValueError on bad shapes."""
         tf = self._m.forward_skeleton(**self._kw(poses, trans, betas))
         return np.asarray(tf)[:, : layout.NUM_JOINTS, :3, 3]
 
     def vertices(self, poses, trans, betas, indices=None) -> np.ndarray:
+        """(T, K, 3) vertex positions in metres, K = ``len(indices)`` (default: all V), with the
+        expression at zero (the face is not posed here)."""
         kw = self._kw(poses, trans, betas)
         if indices is not None:
             kw["vertex_indices"] = list(np.asarray(indices))
         return np.asarray(self._m.forward_vertices(**kw))
 
     def rest_vertices(self, betas=None) -> np.ndarray:
+        """(V, 3) vertices at zero pose and translation (hands at their mean pose)."""
         z = np.zeros((1, layout.POSE_DIM))
         return self.vertices(z, np.zeros((1, 3)), np.zeros(10) if betas is None else betas)[0]
 
     @property
     def num_vertices(self) -> int:
+        """V of the SMPL-X mesh (10475); computes the rest mesh each call."""
         return int(self.rest_vertices().shape[0])
 
 

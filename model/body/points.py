@@ -56,9 +56,11 @@ class PointSet:
 
     @property
     def num_points(self) -> int:
+        """K surface points + J keypoint joints."""
         return len(self.indices) + len(self.keypoints)
 
     def to_dict(self) -> dict:
+        """The JSON form saved with checkpoints and in model.json (``from_dict`` reads it)."""
         return {
             "body_model": self.body_model,
             "indices": list(self.indices),
@@ -67,10 +69,13 @@ class PointSet:
 
     @classmethod
     def from_dict(cls, d: dict) -> PointSet:
+        """The point set of ``to_dict``'s form; KeyError when a key is missing."""
         return cls(d["body_model"], tuple(int(i) for i in d["indices"]), tuple(d["keypoints"]))
 
 
 def make_point_set(body: BodyModel, num_surface: int = 256) -> PointSet:
+    """``num_surface`` rest-pose vertices spread by farthest-point sampling (deterministic for a
+    body model), plus the keypoint joints. ValueError unless 1 <= num_surface <= V."""
     return PointSet(
         body.name, tuple(int(i) for i in farthest_point_sampling(body.rest_vertices(), num_surface))
     )

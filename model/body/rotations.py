@@ -24,21 +24,31 @@ def _flat(x: np.ndarray, tail: tuple[int, ...]) -> tuple[np.ndarray, tuple[int, 
 
 
 def aa_to_matrix(aa: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle (radians) -> (..., 3, 3) rotation matrices (float64).
+
+    This and the other scipy-backed conversions (all but ``matrix_to_6d`` and ``sixd_to_matrix``)
+    raise ``ValueError`` when the input's last axes have another shape.
+    """
     flat, batch = _flat(aa, (3,))
     return Rotation.from_rotvec(flat).as_matrix().reshape(*batch, 3, 3)
 
 
 def matrix_to_aa(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 3) axis-angle, angle in [0, pi] (a matrix that is not
+    orthonormal is first replaced by the nearest rotation, as scipy does)."""
     flat, batch = _flat(m, (3, 3))
     return Rotation.from_matrix(flat).as_rotvec().reshape(*batch, 3)
 
 
 def matrix_to_6d(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> (..., 6): the first two columns, column by column (dtype kept)."""
     m = np.asarray(m)
     return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
 
 
 def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
+    """(..., 6) -> (..., 3, 3) rotation matrices by Gram-Schmidt (float64); any 6 numbers give a
+    rotation (degenerate columns are guarded by a 1e-12 floor on the norms)."""
     d6 = np.asarray(d6, dtype=np.float64)
     a1, a2 = d6[..., 0:3], d6[..., 3:6]
     b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-12)
@@ -49,28 +59,34 @@ def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
 
 
 def aa_to_quat(aa: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle (radians) -> (..., 4) unit quaternions, scalar-last (x, y, z, w)."""
     flat, batch = _flat(aa, (3,))
     return Rotation.from_rotvec(flat).as_quat().reshape(*batch, 4)
 
 
 def quat_to_aa(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions, scalar-last (normalised first) -> (..., 3) axis-angle, angle in [0, pi]."""
     flat, batch = _flat(q, (4,))
     return Rotation.from_quat(flat).as_rotvec().reshape(*batch, 3)
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions, scalar-last."""
     flat, batch = _flat(m, (3, 3))
     return Rotation.from_matrix(flat).as_quat().reshape(*batch, 4)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions, scalar-last (normalised first) -> (..., 3, 3) rotation matrices."""
     flat, batch = _flat(q, (4,))
     return Rotation.from_quat(flat).as_matrix().reshape(*batch, 3, 3)
 
 
 def aa_to_6d(aa: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle (radians) -> (..., 6)."""
     return matrix_to_6d(aa_to_matrix(aa))
 
 
 def sixd_to_aa(d6: np.ndarray) -> np.ndarray:
+    """(..., 6) -> (..., 3) axis-angle (radians), through ``sixd_to_matrix``."""
     return matrix_to_aa(sixd_to_matrix(d6))

@@ -68,10 +68,12 @@ class Skeleton:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The 55 SMPL-X joint names, in joint order."""
         return layout.JOINT_NAMES
 
     @property
     def parents(self) -> tuple[int, ...]:
+        """Each joint's parent index (-1 for the pelvis), in joint order."""
         return layout.PARENTS
 
     def true_axis_angle(self, poses: np.ndarray) -> np.ndarray:

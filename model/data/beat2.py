@@ -68,6 +68,8 @@ class Beat2Take:
 
 
 def parse_take_name(path: Path) -> tuple[int, str]:
+    """(speaker id, speaker name) from a BEAT2 take's file name, ``2_scott_0_1_1.npz`` -> (2,
+    "scott"). Raises ``InputError`` naming the file when it does not start that way."""
     parts = path.stem.split("_")
     if len(parts) < 2 or not parts[0].isdigit():
         raise InputError(
