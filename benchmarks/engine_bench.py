@@ -43,6 +43,12 @@ Rows (``"runner"``):
   control loop would be: its wall ``rtf`` then holds the waits for the GIL (onnxruntime releases
   it in every call), its ``process_cpu_rtf`` the loop's own CPU.
   Window, lookahead and block sizes come from the model's metadata (``model.json``).
+- ``cost``: issue #11's real-time-factor work, before against after in one run: ``EngineBefore``
+  (the face stage's per-frame NumPy analysis and the shipped Silero graph called once per
+  32 ms window, as before) and ``MotionEngine`` (now), paced and unpaced, --cost-s of speech
+  per repeat, alternating for --cost-repeats repeats; medians of this thread's CPU time
+  (``cpu_rtf``, per stage per window) and ``ratio`` = after / before; ``frames_identical``:
+  the two give the same frames and codes, bit for bit.
 
 ``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
 fewer RetNet layers); each row names the translator (audio encoder, onset, layers x width x heads).
@@ -50,9 +56,9 @@ fewer RetNet layers); each row names the translator (audio encoder, onset, layer
     python benchmarks/engine_bench.py [--models small paper] [--minutes 60] [--block-ms 20]
         [--threads 1] [--baseline-s 60] [--lengths-s 10 30 60 120 300]
         [--rows onnx torch regrow paced] [--paced-s 30] [--paced-block-ms 20 10]
-        [--no-paced-baseline] [--beside-loop-ms 1]
+        [--no-paced-baseline] [--beside-loop-ms 1] [--cost-s 10] [--cost-repeats 5]
         [--model-dir DIR]   (an exported model instead of random weights, e.g. the bundled one;
-                             rows onnx and paced only)
+                             rows onnx, paced and cost only)
 """
 
 from __future__ import annotations
@@ -61,6 +67,7 @@ import argparse
 import functools
 import itertools
 import json
+import math
 import os
 import platform
 import sys
@@ -73,9 +80,11 @@ import numpy as np
 import soundfile as sf
 from tqdm import tqdm
 
+from speechact.model import face_live as fl
 from speechact.model.body import layout
 from speechact.model.features import SAMPLE_RATE_HZ, lookahead_samples
 from speechact.model.runtime import STAGES, MotionEngine, OnnxRunner, TorchRunner, generate_offline
+from speechact.model.vad import SileroOnnxBackend
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data"
 
@@ -354,6 +363,249 @@ def bench_paced(model_dir: Path, speech, args) -> list[dict]:
     return rows
 
 
+# --- the engine before issue #11's cost work, for the "cost" rows' baseline in the same run ----
+
+
+class _AudioAnalysisBefore(fl._AudioAnalysis):
+    """The face stage's audio analysis as it was: one frame at a time (np.correlate, np.roots)."""
+
+    def feed(self, samples: np.ndarray) -> None:
+        x = np.asarray(samples, np.float32).reshape(-1)
+        self._buf = np.concatenate([self._buf, x])
+        end_all = self._start + self._buf.shape[0]
+        while fl.frame_end_sample(self._next) <= end_all:
+            e = fl.frame_end_sample(self._next) - self._start
+            w = self._buf[e - fl.ANALYSIS_WINDOW_SAMPLES : e].astype(np.float64)
+            ms = float(np.dot(w, w)) / fl.ANALYSIS_WINDOW_SAMPLES
+            level_db = max(10.0 * math.log10(ms), fl.LEVEL_FLOOR_DB) if ms > 0 else fl.LEVEL_FLOOR_DB
+            formants = fl.lpc_formants_hz(w) if level_db > fl.LEVEL_FLOOR_DB + 20.0 else None
+            self.pending.append((level_db, formants))
+            self._next += 1
+        keep_from = fl.frame_end_sample(self._next - 1) - fl.ANALYSIS_WINDOW_SAMPLES - self._start
+        if keep_from > 0:
+            self._buf = self._buf[keep_from:]
+            self._start += keep_from
+
+
+class FaceLiveBefore(fl.FaceLive):
+    """The face stage as it was: per-frame LPC, head and gaze geometry on 3x3 NumPy arrays
+    (the same values as ``FaceLive``, which the "cost" rows check)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self._audio = _AudioAnalysisBefore()
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.seed = int(seed)
+        self._audio.reset()
+        self._n = 0
+        self._post = np.full(len(fl.VISEME_NAMES), 1.0 / len(fl.VISEME_NAMES))
+        self._ref_db = fl.MOUTH_REF_INIT_DB
+        self._floor_db = fl.NOISE_FLOOR_INIT_DB
+        self._mouth = 0.0
+        self._speaking = 0.0
+        self._prev_head: np.ndarray | None = None
+        self._next_blink = self._first_interval_frames(fl._TAG_BLINK, fl.BLINK_RATE_REST_PER_MIN)
+        self._blink_start = -(10**9)
+        self._blink_frames = 1.0
+        self._fix_target = np.zeros(2)  # (yaw, pitch) offset from the listener (rad)
+        self._next_saccade = 0
+        self._eye = None  # (yaw, pitch) of the gaze direction in the head frame, last frame
+        self._listener = None  # (3,) unit world direction of the listener
+        drift = fl._rng(self.seed, 0, fl._TAG_DRIFT)
+        self._drift_phase = drift.uniform(0.0, 2.0 * np.pi, (2, len(fl.DRIFT_PERIODS_S)))
+
+    def frame(self, poses: np.ndarray, speech_prob: float | None):
+        """The next frame: poses (165,) of the engine's output -> (visemes (5,) float32, blink (2,)
+        float32, mouth_open float, eyes (6,) float32 = L_Eye, R_Eye axis-angle)."""
+        n = self._n
+        self._n += 1
+        level_db, formants = self._audio.pop()
+        gate = self._speech_gate(level_db, speech_prob)
+        loud = min(max((level_db - (self._ref_db - fl.MOUTH_RANGE_DB)) / fl.MOUTH_RANGE_DB, 0.0), 1.0)
+        if gate > 0.5:  # the speaker's reference level: a running quantile of speech frames
+            above = 1.0 if level_db > self._ref_db else 0.0
+            self._ref_db += fl.MOUTH_REF_STEP_DB * (above - (1.0 - fl.MOUTH_REF_QUANTILE))
+        if formants is not None and gate > 0.0:
+            post = fl.vowel_posterior(*formants)
+            self._post = self._post + fl.VISEME_SMOOTHING * gate * (post - self._post)
+        drive = gate * loud
+        visemes = (drive * self._post).astype(np.float32)
+        shape = fl.MOUTH_SHAPE_MIN + (1.0 - fl.MOUTH_SHAPE_MIN) * float(np.dot(self._post, fl._VOWEL_OPEN))
+        target = drive * shape
+        k = fl.MOUTH_ATTACK if target > self._mouth else fl.MOUTH_RELEASE
+        self._mouth = min(max(self._mouth + k * (target - self._mouth), 0.0), 1.0)
+        speaking = 1.0 if (speech_prob if speech_prob is not None else gate) >= 0.5 else 0.0
+        self._speaking += fl.SPEAKING_SMOOTHING * (speaking - self._speaking)
+
+        head = self._head_rotation(poses)
+        head_speed = 0.0
+        if self._prev_head is not None:
+            head_speed = fl._matrix_angle(self._prev_head.T @ head) * fl.FPS
+        self._prev_head = head
+        blink = self._blink(n, head_speed)
+        eyes = self._gaze(n, head)
+        return visemes, np.array([blink, blink], np.float32), float(self._mouth), eyes
+
+    @staticmethod
+    def _head_rotation(poses: np.ndarray) -> np.ndarray:
+        p = np.asarray(poses, np.float64)
+        r = np.eye(3)
+        for j in fl._HEAD_CHAIN:
+            r = r @ fl._rotvec_to_matrix(p[3 * j : 3 * j + 3])
+        return r
+
+    def _gaze(self, n: int, head: np.ndarray) -> np.ndarray:
+        if n >= self._next_saccade:
+            rng = fl._rng(self.seed, n, fl._TAG_GAZE)
+            p_look = fl.P_LOOK_AT_LISTENER_LISTENING + self._speaking * (
+                fl.P_LOOK_AT_LISTENER_SPEAKING - fl.P_LOOK_AT_LISTENER_LISTENING
+            )
+            if rng.random() < p_look:
+                self._fix_target = rng.uniform(-1.0, 1.0, 2) * np.array(fl.FACE_SACCADE_RAD)
+                hold_s = rng.uniform(*fl.FIXATION_FACE_S)
+            else:
+                yaw = rng.uniform(*fl.AVERSION_YAW_RAD) * (1.0 if rng.random() < 0.5 else -1.0)
+                self._fix_target = np.array([yaw, rng.uniform(*fl.AVERSION_PITCH_RAD)])
+                hold_s = rng.uniform(*fl.FIXATION_AVERSION_S)
+            self._next_saccade = n + max(1, int(round(hold_s * fl.FPS)))
+        t_s = n / fl.FPS
+        drift = (
+            fl.DRIFT_AMPLITUDE_RAD
+            * np.sum(np.sin(2.0 * np.pi * t_s / np.array(fl.DRIFT_PERIODS_S) + self._drift_phase), axis=1)
+            / math.sqrt(len(fl.DRIFT_PERIODS_S))
+        )  # (2,) yaw, pitch
+        # The listener is where the head faces on average (the speaker turns to them): a slow
+        # running mean of the head's forward direction; fast head motion leaves it in place,
+        # so the eyes counter-rotate (VOR) and stay on the listener.
+        forward = head[:, 2]  # the head's +z (the face's direction) in the world
+        if self._listener is None:
+            self._listener = forward.copy()
+        self._listener += fl.LISTENER_SMOOTHING * (forward - self._listener)
+        self._listener /= max(float(np.linalg.norm(self._listener)), 1e-9)
+        d = head.T @ self._listener  # listener direction in the head frame
+        yaw = math.atan2(d[0], d[2]) + self._fix_target[0] + drift[0]
+        pitch = math.atan2(-d[1], math.hypot(d[0], d[2])) + self._fix_target[1] + drift[1]
+        want = np.array([yaw, pitch])
+        if self._eye is None:
+            self._eye = want
+        step = want - self._eye
+        size = float(np.hypot(*step))
+        if size > fl.SACCADE_STEP_RAD_PER_FRAME:
+            step *= fl.SACCADE_STEP_RAD_PER_FRAME / size
+        self._eye = self._eye + step
+        yaw_c = min(max(float(self._eye[0]), -fl.EYE_YAW_MAX_RAD), fl.EYE_YAW_MAX_RAD)
+        pitch_c = min(max(float(self._eye[1]), -fl.EYE_PITCH_UP_MAX_RAD), fl.EYE_PITCH_DOWN_MAX_RAD)
+        verge = math.atan2(0.5 * fl.INTERPUPILLARY_M, fl.LISTENER_DISTANCE_M)  # each eye turns inwards
+        left = fl.eye_rotvec(max(yaw_c - verge, -fl.EYE_YAW_MAX_RAD), pitch_c)  # the left eye is at +x
+        right = fl.eye_rotvec(min(yaw_c + verge, fl.EYE_YAW_MAX_RAD), pitch_c)
+        return np.concatenate([left, right]).astype(np.float32)
+
+
+class EngineBefore(MotionEngine):
+    """``MotionEngine`` with the face stage and the voice-activity calls of before: the shipped
+    Silero graph once per 32 ms window (``SileroOnnxBackend(specialise=False)``)."""
+
+    def __init__(self, runner, **kw) -> None:
+        super().__init__(runner, vad=SileroOnnxBackend(specialise=False), **kw)
+
+    def reset(self, seed=None) -> None:
+        super().reset(seed)
+        self._face_live = FaceLiveBefore(self.seed)
+
+
+def _frames_equal(a: list, b: list) -> bool:
+    """Whether two frame lists are the same bit for bit (every field a sink reads)."""
+    fields = ("poses", "trans", "expressions", "visemes", "blink")
+    return len(a) == len(b) and all(
+        all(np.array_equal(getattr(x, k), getattr(y, k)) for k in fields)
+        and x.mouth_open == y.mouth_open
+        and x.speech_prob == y.speech_prob
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+def bench_cost(model_dir: Path, speech, args) -> list[dict]:
+    """Issue #11's cost work, before against after, in one run: ``EngineBefore`` (the face stage
+    and voice-activity calls of before) and ``MotionEngine`` (now), each fed --cost-s of real
+    speech in --block-ms blocks, paced in real time and unpaced, alternating (before, after,
+    after, before, ...) for --cost-repeats repeats so that the machine's load hits both alike.
+    Per variant: medians over the repeats of this thread's CPU time per second of audio
+    (``cpu_rtf``) and per code window of each stage; ``ratio``: after / before of those medians.
+    ``frames_identical``: both give the same frames, bit for bit, for --cost-s of the audio."""
+    runner = OnnxRunner(model_dir, threads=args.threads)
+    meta = runner.meta
+    window_ms = 1e3 * meta.w_m / layout.MOTION_FPS
+    block = round(args.block_ms * SAMPLE_RATE_HZ / 1000)
+    variants = {"before": EngineBefore, "after": MotionEngine}
+    frames, codes = {}, {}
+    for name, cls in variants.items():
+        engine, audio, out = cls(runner), LoopedAudio(speech, block), []
+        for _ in range(int(args.cost_s * SAMPLE_RATE_HZ) // block):
+            out += engine.push(audio.next())
+        frames[name], codes[name] = out + engine.flush(), list(engine.codes)
+    identical = _frames_equal(frames["before"], frames["after"]) and codes["before"] == codes["after"]
+    rows = []
+    for paced in (True, False):
+        runs: dict[str, list[dict]] = {name: [] for name in variants}
+        for rep in range(args.cost_repeats):
+            order = list(variants) if rep % 2 == 0 else list(reversed(variants))
+            for name in order:
+                cls = variants[name]
+                stream_paced(cls(runner), LoopedAudio(speech, block), 1.0, paced=False)  # warm the sessions
+                engine = cls(runner, timer=time.thread_time)
+                run = stream_paced(engine, LoopedAudio(speech, block), args.cost_s, paced=paced)
+                windows = max(1, len(engine.window_s.values))
+                totals = {k: float(sum(v.values)) for k, v in engine.stage_s.items()}
+                cpu_total = float(run["cpu_s"].sum())
+                per_window = {k: 1e3 * v / windows for k, v in totals.items()}
+                per_window["engine_other"] = 1e3 * (cpu_total - sum(totals.values())) / windows
+                runs[name].append(
+                    {
+                        "cpu_rtf": cpu_total / run["audio_s"],
+                        "rtf": float(run["push_s"].sum()) / run["audio_s"],
+                        "stage_cpu_ms_per_window": per_window,
+                    }
+                )
+        med = {}
+        for name, rs in runs.items():
+            med[name] = {
+                "cpu_rtf": float(np.median([r["cpu_rtf"] for r in rs])),
+                "rtf": float(np.median([r["rtf"] for r in rs])),
+                "stage_cpu_ms_per_window": {
+                    k: float(np.median([r["stage_cpu_ms_per_window"][k] for r in rs]))
+                    for k in rs[0]["stage_cpu_ms_per_window"]
+                },
+                "cpu_rtf_per_repeat": [r["cpu_rtf"] for r in rs],
+            }
+        b, a = med["before"], med["after"]
+        rows.append(
+            {
+                "runner": "cost",
+                "paced": paced,
+                "threads": args.threads,
+                "block_ms": 1e3 * block / SAMPLE_RATE_HZ,
+                "audio_s_per_repeat": args.cost_s,
+                "repeats": args.cost_repeats,
+                "window_ms": window_ms,
+                "frames_identical": identical,
+                "vad_specialised": bool(getattr(MotionEngine(runner)._vad.backend, "specialised", False)),
+                "before": b,
+                "after": a,
+                "ratio": {
+                    "cpu_rtf": a["cpu_rtf"] / b["cpu_rtf"],
+                    "rtf": a["rtf"] / b["rtf"],
+                    "stage_cpu_ms_per_window": {
+                        k: (v / b["stage_cpu_ms_per_window"][k] if b["stage_cpu_ms_per_window"][k] else None)
+                        for k, v in a["stage_cpu_ms_per_window"].items()
+                    },
+                },
+            }
+        )
+    return rows
+
+
 def bench_torch(run_dir: Path, speech, args, name: str) -> dict:
     import torch
 
@@ -410,7 +662,7 @@ def bench_regrow(model_dir: Path, speech, args) -> list[dict]:
     return [growing, sliding]
 
 
-ROWS = ("onnx", "torch", "regrow", "paced")
+ROWS = ("onnx", "torch", "regrow", "paced", "cost")
 
 
 def model_sizes(tag: str, model_dir: Path) -> dict:
@@ -462,14 +714,20 @@ def main() -> None:
         default=1.0,
         help="one more paced row with a 100 Hz Python thread busy this long per tick (0: none)",
     )
+    p.add_argument(
+        "--cost-s", type=float, default=10.0, help="audio per repeat of the cost rows (default 10)"
+    )
+    p.add_argument(
+        "--cost-repeats", type=int, default=5, help="repeats of the cost rows, alternating (default 5)"
+    )
     p.add_argument("--work-dir", help="keep the random checkpoints and exports here")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     args.progress = not args.no_progress
     if "onnx" in args.rows and args.minutes < 2:
         p.error("--minutes must be >= 2 (minute 1 vs the last minute)")
-    if args.model_dir and set(args.rows) - {"onnx", "paced"}:
-        p.error("--model-dir runs the rows onnx and paced only (torch and regrow need a training run)")
+    if args.model_dir and set(args.rows) - {"onnx", "paced", "cost"}:
+        p.error("--model-dir runs the rows onnx, paced and cost only (torch and regrow need a training run)")
     speech = real_speech()
     machine = {"arch": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version()}
     if args.model_dir:
@@ -497,6 +755,8 @@ def main() -> None:
             rows += bench_regrow(model_dir, speech, args)
         if "paced" in args.rows:
             rows += bench_paced(model_dir, speech, args)
+        if "cost" in args.rows:
+            rows += bench_cost(model_dir, speech, args)
         load = {"loadavg_1min": os.getloadavg()[0]}  # other processes sharing the CPUs skew timings
         for row in rows:
             print(json.dumps({**sizes, **row, **machine, **load}), flush=True)

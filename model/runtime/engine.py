@@ -340,7 +340,9 @@ class MotionEngine:
             out_poses, out_trans, _ = self._shaper.process(self._poses, out_trans, probs, levels)
             times["shaping"].add(self._timer() - t5 + self._shaping_feed_s)
             self._shaping_feed_s = 0.0
-        frames = []
+        # Each frame is built once, with its face fields: what FaceLive.apply does to a frame
+        # list (the face step on the frame's poses, the gaze into the eye joints), in place.
+        frames, face, timer, face_s = [], self._face_live, self._timer, self._face_feed_s
         for j in range(meta.w_m):
             n = self._frames_out
             if limit is not None and n >= limit:
@@ -348,21 +350,27 @@ class MotionEngine:
             prob = None if probs is None else float(probs[j])
             if prob is not None and prob >= _SPEECH_THRESHOLD:
                 self._speech_frames += 1
+            poses = np.array(out_poses[j], np.float32)
+            t6 = timer()
+            visemes, blink, mouth, eyes = face.frame(poses, prob)
+            face_s += timer() - t6
+            poses[_EYES] = eyes
             frames.append(
                 MotionFrame(
                     t_s=n / layout.MOTION_FPS,
-                    poses=out_poses[j].copy(),
+                    poses=poses,
                     trans=np.array(out_trans[j], np.float32),
                     expressions=np.array(expressions[j], np.float32),
                     index=n,
                     origin_s=origin,
                     speech_prob=prob,
+                    visemes=visemes,
+                    blink=blink,
+                    mouth_open=float(np.float32(mouth)),
                 )
             )
             self._frames_out += 1
-        t6 = self._timer()
-        frames = self._face_live.apply(frames)
-        times["face_live"].add(self._timer() - t6 + self._face_feed_s)
+        times["face_live"].add(face_s)
         self._face_feed_s = 0.0
         return frames
 
@@ -391,6 +399,8 @@ class MotionEngine:
 
 
 _SPEECH_THRESHOLD = 0.5  # speechact.model.vad.SPEECH_THRESHOLD (stats: speech frames)
+# the eye joints' axis-angles in a pose vector (L_Eye then R_Eye), which the face stage's gaze sets
+_EYES = slice(3 * layout.JOINT_INDEX["L_Eye"], 3 * layout.JOINT_INDEX["L_Eye"] + 6)
 
 
 def _window_probs(buf, w_m: int) -> np.ndarray:
