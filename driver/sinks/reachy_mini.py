@@ -37,11 +37,12 @@ SDK link lost, the daemon perhaps still there).
 from __future__ import annotations
 
 import importlib.util
+import threading
 import time
 
 import numpy as np
 
-from speechact.driver.bus.base import Bus, BusDisconnected, BusError
+from speechact.driver.bus.base import Bus, BusDisconnected, BusError, ReconnectTimer
 from speechact.driver.bus.control import BusController
 from speechact.driver.bus.guard import Guard, GuardTarget
 from speechact.driver.stream import SinkFailed
@@ -62,6 +63,10 @@ DEFAULT_PORT = 8000  # the daemon's FastAPI port (``reachy-mini-daemon --fastapi
 CONTROL_HZ = 50.0  # the daemon's own control loop runs at 50 Hz (mockup backend: control_frequency)
 CONNECT_TIMEOUT_S = 5.0
 TORQUE_CONFIRM_TIMEOUT_S = 3.0  # the daemon publishes its status about once a second
+RECONNECT_INTERVAL_S = 1.0  # a lost daemon link is retried this often ...
+RECONNECT_TIMEOUT_S = 10.0  # ... for this long (a daemon restart), then the stream stops
+RECONNECT_CONNECT_S = 2.0  # one attempt's connect timeout (the control loop waits for it)
+FIRST_STATE_S = 2.0  # after a reconnect: how long to wait for the daemon's first present pose
 GUARD_EASE_MAX_S = 5.0  # the guard's ease to the init pose lasts at most this (unless limits need more)
 GUARD_FIRE_TIMEOUT_S = 20.0  # how long close() waits for a fired guard (its own steps are bounded)
 INSTALL_HINT = (
@@ -92,6 +97,13 @@ class ReachyMiniBus(Bus):
 
     ``client_factory(host, port, timeout_s)`` makes the SDK client (default: ``reachy_mini.
     ReachyMini`` without media, automatic body yaw off so that the body yaw is ours).
+
+    A lost link (the daemon restarts, the network drops) is reported once and retried in
+    ``poll`` every ``reconnect_interval_s`` for ``reconnect_timeout_s``, then ``poll`` raises
+    ``BusDisconnected`` (the stream stops). A reconnect waits for the daemon's present pose, turns
+    the motors on again if they were (the SDK pins the targets to the present pose first) and
+    hands every axis back to the controller, which continues from that pose at rest within the
+    limits (no jump to where the lost link left the command).
     """
 
     kind = "reachy-mini"
@@ -112,14 +124,20 @@ class ReachyMiniBus(Bus):
         connect_timeout_s: float = CONNECT_TIMEOUT_S,
         torque_confirm_timeout_s: float = TORQUE_CONFIRM_TIMEOUT_S,
         client_factory=None,
+        reconnect_interval_s: float = RECONNECT_INTERVAL_S,
+        reconnect_timeout_s: float = RECONNECT_TIMEOUT_S,
+        clock=time.monotonic,
     ) -> None:
         super().__init__()
+        self._reconnect = ReconnectTimer(reconnect_interval_s, reconnect_timeout_s, clock)
+        self._clock = clock
         self.host, self.port = host, int(port)
         self.connect_timeout_s = connect_timeout_s
         self.torque_confirm_timeout_s = torque_confirm_timeout_s
         self._factory = client_factory or _sdk_client
         self.mini = None
         self._lost = False
+        self._attempt: _Attempt | None = None
         self._torque_on = False
         self.servo_ids = ()  # no servo ids: the daemon addresses the motors
 
@@ -136,6 +154,7 @@ class ReachyMiniBus(Bus):
                 "(`reachy-mini-daemon`, or `reachy-mini-daemon --mockup-sim` for a simulated robot)"
             ) from None
         self._lost = False
+        self._reconnect.back()
 
     def close(self) -> None:
         """Disconnect; motors off first if they are still on (an open() cut short, e.g. by Ctrl-C
@@ -143,36 +162,74 @@ class ReachyMiniBus(Bus):
         if self.mini is not None and self._torque_on and not self._lost:
             self.set_torque(False)
         mini, self.mini = self.mini, None
-        if mini is None:
-            return
-        try:
-            mini.__exit__(None, None, None)  # media (none) and the WebSocket client
-        except Exception:
-            mini.client.disconnect()
+        _disconnect(mini)
+        attempt, self._attempt = self._attempt, None
+        if attempt is not None:  # a reconnect under way: its client is not ours to keep
+            attempt.abandoned = True
+            if attempt.done.wait(RECONNECT_CONNECT_S + FIRST_STATE_S + 1.0):
+                _disconnect(attempt.mini)
 
     def read_positions(self) -> dict[str, float]:
         if self.mini is None or self._lost:
             return {}
-        try:
-            head, antennas = self.mini.get_current_joint_positions()
-            pose = self.mini.get_current_head_pose()
-        except (ConnectionError, AssertionError):  # the SDK asserts when nothing was received yet
-            return {}
-        q = axes_from_state(pose, float(head[0]), antennas)  # head joint 0 is the body rotation
-        if not np.isfinite(q).all():
-            return {}
-        return dict(zip(AXES, q.tolist()))
+        return _present(self.mini)
 
     def write_positions(self, positions: dict[str, float]) -> None:
-        if self.mini is None or self._lost:
+        """One target to the daemon; a lost link is reported once and retried in ``poll``."""
+        if self.mini is None:
             raise BusDisconnected(f"{self.where}: not connected")
+        if self._lost:
+            return  # nothing reaches the daemon until poll() reconnects
         q = np.array([positions[a] for a in AXES], dtype=np.float64)
         pose, antennas, body_yaw = command_pose(q)
         try:
             self.mini.set_target(head=pose, antennas=antennas, body_yaw=body_yaw)
         except Exception as e:  # ConnectionError, or the WebSocket's own ConnectionClosed
-            self._lost = True
-            raise BusDisconnected(f"{self.where}: link lost ({type(e).__name__}: {e})") from None
+            self._link_lost(e)
+
+    def _link_lost(self, e: BaseException) -> None:
+        if not self._lost:
+            self.log.fault(BusDisconnected(f"{self.where}: link lost ({type(e).__name__}: {e})"))
+            self._reconnect.lost()
+        self._lost = True
+
+    def poll(self, now_s: float) -> list[str]:
+        """While the link is lost: a reconnect attempt when one is due, in a thread (the control
+        loop keeps its rate); raises ``BusDisconnected`` once the link has been gone longer than
+        ``reconnect_timeout_s``; returns every axis once a new link has the present pose."""
+        if not self._lost or self.mini is None:
+            return []
+        r = self._reconnect
+        attempt = self._attempt
+        if attempt is None:
+            if r.due(now_s, f"{self.where}: link lost"):
+                self.log.info(
+                    "reconnect_attempt",
+                    None,
+                    f"{self.where}: reconnecting (attempt {r.attempts}, gone {r.gone_s(now_s):.1f} s "
+                    f"of {r.timeout_s:.1f} s allowed)",
+                )
+                self._attempt = _Attempt(self._factory, self.host, self.port)
+            return []
+        if not attempt.done.is_set():
+            if r.gone_s(now_s) > r.timeout_s:
+                raise BusDisconnected(f"{self.where}: link lost for {r.gone_s(now_s):.1f} s; giving up")
+            return []
+        self._attempt = None
+        if attempt.mini is None:
+            return []
+        old, self.mini = self.mini, attempt.mini
+        _disconnect(old)
+        self._lost = False
+        try:
+            if self._torque_on:
+                self.mini.enable_motors()  # the SDK pins every target to the present pose first
+        except Exception as e:
+            self._link_lost(e)
+            return []
+        r.back()
+        self.log.recovered("reconnect", None, f"{self.where}: reconnected; continuing from the present pose")
+        return list(AXES)
 
     def set_torque(self, enabled: bool) -> None:
         if enabled:
@@ -184,8 +241,8 @@ class ReachyMiniBus(Bus):
         self._torque_on = False
         self.torque_off_sent = False
         self.torque_off_unconfirmed = AXES
-        if self.mini is None:
-            return
+        if self.mini is None or self._lost:
+            return  # nothing reaches the daemon (the bus guard can try its HTTP API)
         try:
             self.mini.disable_motors()
             self.torque_off_sent = True
@@ -219,6 +276,61 @@ class ReachyMiniBus(Bus):
 
     def link_state(self, now_s: float) -> str | None:
         return "daemon link lost" if self._lost else None
+
+
+def _present(mini) -> dict[str, float]:
+    """The daemon's present pose as {axis: value} ({} before its first state message)."""
+    try:
+        head, antennas = mini.get_current_joint_positions()
+        pose = mini.get_current_head_pose()
+    except (ConnectionError, AssertionError):  # the SDK asserts when nothing was received yet
+        return {}
+    q = axes_from_state(pose, float(head[0]), antennas)  # head joint 0 is the body rotation
+    if not np.isfinite(q).all():
+        return {}
+    return dict(zip(AXES, q.tolist()))
+
+
+class _Attempt:
+    """One reconnect attempt in a thread: a new SDK client that has the present pose (the
+    controller resyncs from it), or None. Bounded: connect timeout + ``FIRST_STATE_S``."""
+
+    def __init__(self, factory, host: str, port: int) -> None:
+        self.mini = None
+        self.done = threading.Event()
+        self.abandoned = False
+        self._factory, self._host, self._port = factory, host, port
+        threading.Thread(target=self._run, name="reachy-mini-reconnect", daemon=True).start()
+
+    def _run(self) -> None:
+        mini = None
+        try:
+            mini = self._factory(self._host, self._port, RECONNECT_CONNECT_S)
+            deadline = time.monotonic() + FIRST_STATE_S
+            while not _present(mini):
+                if time.monotonic() > deadline:
+                    raise TimeoutError("no present pose after connecting")
+                time.sleep(0.05)
+        except Exception:  # not up yet (refused, not ready, timed out)
+            _disconnect(mini)
+            mini = None
+        if self.abandoned:  # the bus closed meanwhile
+            _disconnect(mini)
+            mini = None
+        self.mini = mini
+        self.done.set()
+
+
+def _disconnect(mini) -> None:
+    if mini is None:
+        return
+    try:
+        mini.__exit__(None, None, None)  # media (none) and the WebSocket client
+    except Exception:
+        try:
+            mini.client.disconnect()
+        except Exception:
+            pass
 
 
 def guard_target(host: str, port: int) -> GuardTarget:

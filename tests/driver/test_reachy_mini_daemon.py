@@ -114,6 +114,41 @@ bus.close()
 print("CLOSED", bus.torque_off_sent, bus.torque_off_unconfirmed, flush=True)
 """
 )
+# The sink through its Python API with a lost daemon link retried for argv[4] s: the take played
+# back and forth until a line on stdin; the controller's messages on stdout as they come.
+RESTART = (
+    LOAD
+    + """
+import json, threading, time
+import numpy as np
+from speechact.driver.sinks.reachy_mini import ReachyMiniBus, ReachyMiniSink
+from speechact.model.frame import MotionFrame
+port, take, budget = int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+z = np.load(take)
+n = len(z["poses"])
+sink = ReachyMiniSink(bus=ReachyMiniBus("127.0.0.1", port, reconnect_timeout_s=budget))
+sink.open()
+stop = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
+print("PLAYING", flush=True)
+t0, i = time.monotonic(), 0
+try:
+    while not stop.is_set() and i < 30 * 600:
+        k = i % (2 * n - 2)
+        k = k if k < n else 2 * n - 2 - k
+        sink.write(MotionFrame(i / 30, z["poses"][k], z["trans"][k], z["expressions"][k], index=i,
+                               speech_prob=0.5))
+        i += 1
+        for m in sink.take_messages():
+            print("MSG", m, flush=True)
+        time.sleep(max(0.0, t0 + i / 30 - time.monotonic()))
+finally:
+    sink.close()
+for m in sink.take_messages():
+    print("MSG", m, flush=True)
+print(json.dumps(sink.stats()["buses"]["reachy-mini"]), flush=True)
+"""
+)
 
 
 def _reachy_python() -> str | None:
@@ -158,8 +193,8 @@ PRESENT = "/api/state/full?use_pose_matrix=true"
 class Daemon:
     """``reachy-mini-daemon --mockup-sim`` on a free port, in its own HOME."""
 
-    def __init__(self, tmp: Path) -> None:
-        self.port = _free_port()
+    def __init__(self, tmp: Path, port: int | None = None) -> None:
+        self.port = port or _free_port()
         self.log = tmp / "daemon.log"
         env = dict(os.environ, HOME=str(tmp), **NO_TELEMETRY)
         cmd = [
@@ -522,3 +557,65 @@ def test_sigkill_with_no_guard_leaves_the_motors_on(daemon, tmp_path):
         urllib.request.urlopen(req, timeout=5).close()  # leave the shared daemon with motors off
     assert mode == "enabled"
     assert "speechact guard" not in err
+
+
+def _moving(d: Daemon, start: np.ndarray, timeout_s: float) -> bool:
+    """Wait until the daemon's head moved away from ``start`` with the motors on."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if d.motors() == "enabled" and np.abs(d.present() - start).max() > 0.1:
+                return True
+        except Exception:
+            pass
+        time.sleep(0.05)
+    return False
+
+
+def test_a_daemon_that_restarts_is_reconnected_and_driven_on_from_its_present_pose(tmp_path):
+    """The daemon dies mid-stream and a new one comes up on the same port: the sink reconnects,
+    continues from the new daemon's present pose within the limits, and ends at neutral, motors off."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    first = Daemon(tmp_path / "a")
+    second = None
+    cmd = [PY, "-c", RESTART, str(ROOT), str(first.port), str(TAKE), str(DAEMON_START_S)]
+    p = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
+    )
+    obs = None
+    try:
+        assert p.stdout.readline().strip() == "PLAYING", p.stderr.read()[-3000:]
+        assert _moving(first, first.present(), 60)
+        first.proc.kill()  # the daemon dies; the stream goes on retrying
+        first.proc.wait(10)
+        second = Daemon(tmp_path / "b", port=first.port)  # it starts asleep, motors as it likes
+        restarted = second.present()
+        obs = Observer(second.port)
+        obs.start()
+        assert _moving(second, restarted, DAEMON_START_S), "the stream did not drive the new daemon"
+        time.sleep(1.0)
+        out, err = p.communicate("\n", timeout=60)
+        t, q = obs.finish()
+        _at_neutral(second)
+        assert second.motors() == "disabled"
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        if obs is not None:
+            obs.stop_evt.set()
+        first.stop()
+        if second is not None:
+            second.stop()
+    assert p.returncode == 0, err[-3000:]
+    _check_targets(t, q)
+    assert np.abs(q[0] - restarted).max() < 0.2  # continued from the new daemon's pose: no jump
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["recoveries"].get("reconnect") == 1 and stats["faults"].get("disconnect", 0) >= 1
+    assert stats["limit_violations"] == 0 and stats["velocity_violations"] == 0
+    # at most one per axis, at the tick after the resync: the controller books the resynced
+    # axes' velocity as 0 while the filter's first step from rest has already accelerated
+    assert stats["acceleration_violations"] <= stats["resyncs"] == len(rm.AXES)
+    assert stats["torque_off"] is True
+    assert "reconnected; continuing from the present pose" in out, out[-3000:]
