@@ -184,6 +184,12 @@ class _Reblocker:
                 raise InputError(f"{name}: cannot resample from {rate_hz} Hz ({e})") from e
         self._carry = np.zeros(0, np.float32)
 
+    def held(self) -> float:
+        """16 kHz samples fed in but not yet out: soxr's streaming filter holds back 20-30 ms of
+        output (its ``delay()``: the output the input so far implies minus what came out); 0
+        without resampling. A block's last sample was heard that long before the latest piece's end."""
+        return 0.0 if self._resampler is None else float(self._resampler.delay())
+
     def feed(self, mono: np.ndarray, last: bool = False) -> list[np.ndarray]:
         """Add mono samples (last=True at the end of the stream); return the complete blocks,
         plus the shorter remainder when ``last``."""
@@ -579,6 +585,7 @@ class MicAudioSource:
     see ``resolve_device``). Opens the device at 16 kHz when it supports that rate, else at its
     default rate with soxr resampling, with PortAudio's ``latency`` (``"low"`` by default: a
     high-latency input buffers ~85 ms before the callback where a low one buffers ~13 ms).
+    ``rate_hz`` opens it at that rate instead (resampled when not 16 kHz).
 
     PortAudio's callback puts each piece on a bounded queue (about 2 s; a full queue drops the
     piece and counts it) with its arrival time: the time its last sample was at the ADC
@@ -599,6 +606,7 @@ class MicAudioSource:
         queue_timeout_s: float = 2.0,
         first_block_timeout_s: float = FIRST_BLOCK_TIMEOUT_S,
         latency: str | float = DEFAULT_MIC_LATENCY,
+        rate_hz: int | None = None,
     ) -> None:
         self.block = block_samples(block_ms)
         self.block_ms = float(block_ms)
@@ -613,7 +621,10 @@ class MicAudioSource:
         self.device_index, info = resolve_device(sd, self.device, "input", label)
         self.device_name = str(info.get("name", device))
         self.host_api = host_api_name(sd, info)
-        self.rate_hz = device_rate_hz(sd, self.device_index, info, "input")
+        if rate_hz is not None:
+            self.rate_hz = int(rate_hz)
+        else:
+            self.rate_hz = device_rate_hz(sd, self.device_index, info, "input")
         self._reblock = _Reblocker(label, self.rate_hz, self.block)
         self._check = _Checker(label, self.rate_hz, 1)
         self._count = _Counters()
@@ -673,8 +684,9 @@ class MicAudioSource:
                 self.first_block_s = time.monotonic() - self._started_s
             self._check.check(piece[:, None])
             out = self._reblock.feed(piece)
-            # Block j of k ends (k - 1 - j) blocks + the carried remainder before the piece's end.
-            rest = self._reblock._carry.shape[0]
+            # Block j of k ends (k - 1 - j) blocks + the carried remainder + what the resampler
+            # still holds back (heard, not yet out of its filter) before the piece's end.
+            rest = self._reblock._carry.shape[0] + self._reblock.held()
             for j, block in enumerate(out):
                 self._count.add(block)
                 yield block, arrival - (rest + (len(out) - 1 - j) * self.block) / SAMPLE_RATE_HZ

@@ -197,18 +197,23 @@ class Playback:
         n16 = x.shape[0]
         self.pushed_s += n16 / SAMPLE_RATE_HZ
         first_due = float(arrival_s) + self.delay_s - (n16 - 1) / SAMPLE_RATE_HZ
+        # soxr's streaming filter holds back output (~21 ms at 16 -> 48 kHz; its delay(), in
+        # output samples) that belongs before this block: the block's first sample lands that
+        # far after the timeline's end, where its due time is compared.
+        held = 0
         if self._resampler is not None:
+            held = round(self._resampler.delay())
             x = self._resampler.resample_chunk(np.ascontiguousarray(x))
         rate = self.rate_hz
         with self._lock:
             if self._t0 is None:
-                self._t0 = first_due
+                self._t0 = first_due - held / rate
                 self._next_in = 0
             want = round((first_due - self._t0) * rate)
-            self._placement.add((self._next_in - want) / rate)
-            if abs(want - self._next_in) > RESYNC_S * rate:
+            self._placement.add((self._next_in + held - want) / rate)
+            if abs(want - (self._next_in + held)) > RESYNC_S * rate:
                 self.resyncs += 1
-                self._next_in = want
+                self._next_in = want - held
             start = self._next_in
             self._next_in = start + x.shape[0]
             self._last_due_s = self._t0 + (self._next_in - 1) / rate

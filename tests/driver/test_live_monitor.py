@@ -322,3 +322,160 @@ def test_ctrl_c_stops_the_live_monitor_promptly_and_closes_the_output(devices, s
     assert np.max(np.abs(after)) < 1e-4, np.max(np.abs(after))  # ... and stopped with the stream
     # The frames stopped too: none arrived after the interrupt's drain.
     assert frames.shape[0] > 0 and frames[:, 1].max() < exited
+
+
+# -- a microphone at another rate than 16 kHz: its blocks keep the sound's time --------------------
+
+
+class _Collect:
+    """A ``MicAudioSource`` read on a daemon thread for ``seconds``: (samples, block end times)."""
+
+    def __init__(self, src, seconds: float) -> None:
+        self.src, self.n = src, round(seconds * 1000 / src.block_ms)
+        self.got: list = []
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for block, arrival in self.src.blocks():
+                self.got.append((block, arrival))
+                if len(self.got) >= self.n:
+                    break
+        except BaseException as e:
+            self.error = e
+
+    def result(self, timeout_s: float):
+        self._thread.join(timeout_s)
+        self.src.close()
+        assert not self._thread.is_alive() and self.error is None, self.error
+        x = np.concatenate([b for b, _ in self.got])
+        n = self.got[0][0].shape[0]
+        ends = np.array([a for _, a in self.got])
+        return x, ends - (np.arange(1, ends.shape[0] + 1) * n - 1) / SAMPLE_RATE_HZ
+
+
+def test_a_resampled_microphone_times_its_blocks_like_a_16k_one(devices, speech_20s):
+    """The same microphone opened at 16 kHz and at 48 kHz (resampled by soxr, whose streaming
+    filter holds back 20-30 ms of output): the same sound gets the same time from both. The
+    held-back samples were heard before the block that finally brings them out, so a block's
+    end time is the arrival of the device's piece minus what the resampler still holds."""
+    from speechact.driver.audio import MicAudioSource
+
+    feed = devices.feed(speech_20s)
+    try:
+        time.sleep(0.3)
+        runs = [
+            _Collect(MicAudioSource(REC_BLOCK_MS, devices.mic, latency=REC_LATENCY_S, rate_hz=r), 3.0)
+            for r in (SAMPLE_RATE_HZ, 48000)
+        ]
+        (a, a_t), (b, b_t) = (r.result(timeout_s=15) for r in runs)
+    finally:
+        feed.terminate()
+        feed.wait(timeout=5)
+    assert runs[1].src.stats()["resampled"] and not runs[0].src.stats()["resampled"]
+    t0 = float(np.median(a_t))  # the time of a's sample 0
+    pieces = _voiced_pieces(a, a_t, t0 + 0.5, t0 + a.shape[0] / SAMPLE_RATE_HZ - 0.3)
+    assert len(pieces) >= 5
+    found = [_find(x, b, b_t, t) for t, x in pieces]
+    errs = np.array([f - t for (t, _), (f, pk) in zip(pieces, found) if pk > 0.9])
+    print("48k - 16k ms", np.round(errs * 1e3, 1).tolist())
+    assert errs.shape[0] >= 0.8 * len(pieces)
+    # Two recordings of one source through PortAudio, each timed from its ADC times: one block
+    # of each and 5 ms for PulseAudio's latency reports (the resampler's hold-back, 20-30 ms,
+    # would be outside).
+    assert abs(np.median(errs)) < 0.007, np.round(errs * 1e3, 1).tolist()
+
+
+class _PaStream:
+    """PortAudio's input stream at the callback level (what sounddevice hands ``MicAudioSource``):
+    ``start()`` delivers ``pieces`` pieces of ``frames`` samples with exact ADC times on a clock
+    of its own (the monotonic clock - 1000 s), as fast as the callback takes them."""
+
+    def __init__(self, *, samplerate, blocksize, callback, pieces, t0_pa, **_) -> None:
+        self.rate, self.frames, self.callback = samplerate, blocksize, callback
+        self.pieces, self.t0_pa = pieces, t0_pa
+        self.latency = 0.01
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import types
+
+        rng = np.random.default_rng(0)
+        for p in range(self.pieces):
+            x = rng.standard_normal((self.frames, 1)).astype(np.float32) * 0.1
+            ti = types.SimpleNamespace(
+                currentTime=time.monotonic() - 1000.0,
+                inputBufferAdcTime=self.t0_pa + p * self.frames / self.rate,
+            )
+            self.callback(x, self.frames, ti, 0)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def abort(self) -> None:
+        self._thread.join(timeout=5)
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("rate_hz", [16000, 48000, 44100])
+def test_mic_block_times_count_what_the_resampler_holds_back(devices, rate_hz):
+    """Each 16 kHz block's time is when its last sample was at the ADC, exactly, whatever the
+    device's rate: soxr's streaming filter holds back 6-21 ms of output (varying with its
+    internal blocking), which the block times once left out (blocks stamped that much late)."""
+    import types
+
+    import sounddevice as sd
+
+    from speechact.driver.audio import MicAudioSource
+
+    src = MicAudioSource(20.0, devices.mic, rate_hz=rate_hz)
+    # sample 0 was heard 1.8 s ago (PortAudio's times are trusted within PA_TIME_SANE_S of now)
+    t0_pa = time.monotonic() - 1000.0 - 1.8
+    pieces = 150  # 1.5 s in 10 ms pieces
+    src._sd = types.SimpleNamespace(
+        PortAudioError=sd.PortAudioError,
+        InputStream=lambda **kw: _PaStream(**kw, pieces=pieces, t0_pa=t0_pa),
+    )
+    got = []
+    try:
+        for _block, end in src.blocks():
+            got.append(end)
+            if len(got) == 60:  # 1.2 s: the resampler's hold-back is in every one
+                break
+    finally:
+        src.close()
+    ends = np.array(got)
+    # The end of block j (20 ms each): sample 0's time + (j + 1) * 20 ms, on the monotonic clock
+    # (PaClock's offset is exact to the few microseconds between the fake's clock reading and
+    # the callback's).
+    want = t0_pa + 1000.0 + np.arange(1, ends.shape[0] + 1) * 0.020
+    err_ms = (ends - want) * 1e3
+    assert np.abs(err_ms).max() < 0.5, np.round(err_ms, 2).tolist()
+
+
+@pytest.mark.parametrize("rate_hz", [None, 48000], ids=["16k", "48k-resampled"])
+def test_playback_places_each_block_at_its_due_time_through_the_resampler(devices, rate_hz):
+    """A block's place on the playback's timeline is its due time, also through soxr (whose
+    streaming filter holds back ~21 ms of output at 16 -> 48 kHz, output that belongs before the
+    block): so a resampled playback keeps the same room (RESYNC_S) around a jittery source as a
+    16 kHz one, and a source that jumps 25 ms ahead is followed contiguously, not re-placed."""
+    from speechact.driver.playback import RESYNC_S, Playback
+
+    pb = Playback(devices.speaker, delay_s=0.3, rate_hz=rate_hz, drain_timeout_s=0.5)
+    x = (0.1 * np.sin(np.arange(320) * 0.3)).astype(np.float32)
+    with pb:
+        t0 = time.monotonic()
+        for i in range(50):  # 1 s of 20 ms blocks, due contiguously...
+            pb.push(x, t0 + (i + 1) * 0.020)
+        for i in range(50, 60):  # ... then 25 ms later than contiguous (a source's pause)
+            pb.push(x, t0 + (i + 1) * 0.020 + 0.025)
+    st = pb.stats()
+    assert st["resampled"] == (rate_hz is not None)
+    placement = st["placement_error_ms"]
+    assert abs(placement["p50"]) < 0.1, placement  # on its due time, to the sample
+    assert 0.025 * 1e3 < RESYNC_S * 1e3 and placement["max"] < 0.1, placement
+    assert st["resyncs"] == 0, st
