@@ -221,8 +221,8 @@ def test_batched_windows_give_exactly_the_per_block_probabilities(backend, speec
     assert many.shape == (40,) and 0.0 <= many.min() and many.max() <= 1.0
 
 
-def test_the_specialised_graphs_give_the_shipped_graphs_probabilities(backend, speech):
-    """With onnx installed the backend splits Silero's graph (encoder over all windows of a call,
+def test_the_k_windows_graph_gives_the_shipped_graphs_probabilities(backend, speech):
+    """With onnx installed the backend specialises Silero's graph (encoder over all windows of a call,
     then the LSTM stepping through them): on real speech, for batches of 1 to more than
     SPECIALISED_MAX_BATCH windows, exactly the probabilities and states of the shipped graph
     called once per window."""
