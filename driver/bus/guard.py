@@ -241,7 +241,8 @@ def _can_torque_off(t: dict) -> tuple[int, list[int]]:
 
 
 # Reachy Mini: its daemon's HTTP API (reachy_mini/daemon/app/routers/{state,move,motors}.py).
-def _http(url: str, method: str = "GET", body: dict | None = None):
+def http_json(url: str, method: str = "GET", body: dict | None = None):
+    """One JSON request (``HTTP_TIMEOUT_S``); raises ``OSError`` / ``ValueError``."""
     import urllib.request
 
     data = json.dumps(body).encode() if body is not None else None
@@ -275,7 +276,7 @@ def _reachy_torque_off(t: dict) -> tuple[int, list[int], str]:
     state, deadline = None, time.monotonic() + OPEN_RETRY_S
     while state is None:
         try:
-            state = _http(base + "/api/state/full?with_control_mode=true&with_head_pose=true")
+            state = http_json(base + "/api/state/full?with_control_mode=true&with_head_pose=true")
         except (OSError, ValueError):
             if time.monotonic() > deadline:
                 return 0, [], "the daemon does not answer"
@@ -288,11 +289,11 @@ def _reachy_torque_off(t: dict) -> tuple[int, list[int], str]:
                 move = {"head_pose": {"x": 0, "y": 0, "z": 0, "roll": 0, "pitch": 0, "yaw": 0},
                         "antennas": list(t["ease"]["antennas"]), "body_yaw": 0.0,
                         "duration": duration, "interpolation": "minjerk"}  # fmt: skip
-                uuid = (_http(base + "/api/move/goto", "POST", move) or {}).get("uuid")
+                uuid = (http_json(base + "/api/move/goto", "POST", move) or {}).get("uuid")
                 end = time.monotonic() + duration + 1.0
                 while time.monotonic() < end:
                     time.sleep(0.1)
-                    running = [m.get("uuid") for m in _http(base + "/api/move/running") or []]
+                    running = [m.get("uuid") for m in http_json(base + "/api/move/running") or []]
                     if uuid not in running:
                         break
                 done = f"eased to the init pose in {duration:.1f} s"
@@ -301,7 +302,7 @@ def _reachy_torque_off(t: dict) -> tuple[int, list[int], str]:
     sent = 0
     for _ in range(ROUNDS):
         try:
-            _http(base + "/api/motors/set_mode/disabled", "POST")
+            http_json(base + "/api/motors/set_mode/disabled", "POST")
             sent += 1
         except (OSError, ValueError):
             time.sleep(0.2)
@@ -309,7 +310,7 @@ def _reachy_torque_off(t: dict) -> tuple[int, list[int], str]:
         end = time.monotonic() + CONFIRM_S
         while time.monotonic() < end:
             try:
-                if (_http(base + "/api/motors/status") or {}).get("mode") == "disabled":
+                if (http_json(base + "/api/motors/status") or {}).get("mode") == "disabled":
                     return sent, [1], done
             except (OSError, ValueError):
                 pass

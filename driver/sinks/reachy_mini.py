@@ -44,7 +44,7 @@ import numpy as np
 
 from speechact.driver.bus.base import Bus, BusDisconnected, BusError, ReconnectTimer
 from speechact.driver.bus.control import BusController
-from speechact.driver.bus.guard import Guard, GuardTarget
+from speechact.driver.bus.guard import Guard, GuardTarget, http_json
 from speechact.driver.stream import SinkFailed
 from speechact.model.errors import InputError
 from speechact.model.frame import MotionFrame
@@ -64,9 +64,10 @@ CONTROL_HZ = 50.0  # the daemon's own control loop runs at 50 Hz (mockup backend
 CONNECT_TIMEOUT_S = 5.0
 TORQUE_CONFIRM_TIMEOUT_S = 3.0  # the daemon publishes its status about once a second
 RECONNECT_INTERVAL_S = 1.0  # a lost daemon link is retried this often ...
-RECONNECT_TIMEOUT_S = 10.0  # ... for this long (a daemon restart), then the stream stops
+RECONNECT_TIMEOUT_S = 15.0  # ... for this long (a daemon restart), then the stream stops
 RECONNECT_CONNECT_S = 2.0  # one attempt's connect timeout (the control loop waits for it)
 FIRST_STATE_S = 2.0  # after a reconnect: how long to wait for the daemon's first present pose
+MOVE_WAIT_S = 8.0  # ... and for a move of its own to end (a restarted daemon's wake-up)
 GUARD_EASE_MAX_S = 5.0  # the guard's ease to the init pose lasts at most this (unless limits need more)
 GUARD_FIRE_TIMEOUT_S = 20.0  # how long close() waits for a fired guard (its own steps are bounded)
 INSTALL_HINT = (
@@ -100,7 +101,9 @@ class ReachyMiniBus(Bus):
 
     A lost link (the daemon restarts, the network drops) is reported once and retried in
     ``poll`` every ``reconnect_interval_s`` for ``reconnect_timeout_s``, then ``poll`` raises
-    ``BusDisconnected`` (the stream stops). A reconnect waits for the daemon's present pose, turns
+    ``BusDisconnected`` (the stream stops). A reconnect waits until the daemon plays no move of its
+    own (``/api/move/running``: a restarted daemon's wake-up ignores our targets while it plays,
+    and would leave the head elsewhere than where we resumed), then for its present pose, turns
     the motors on again if they were (the SDK pins the targets to the present pose first) and
     hands every axis back to the controller, which continues from that pose at rest within the
     limits (no jump to where the lost link left the command).
@@ -165,9 +168,7 @@ class ReachyMiniBus(Bus):
         _disconnect(mini)
         attempt, self._attempt = self._attempt, None
         if attempt is not None:  # a reconnect under way: its client is not ours to keep
-            attempt.abandoned = True
-            if attempt.done.wait(RECONNECT_CONNECT_S + FIRST_STATE_S + 1.0):
-                _disconnect(attempt.mini)
+            attempt.abandon()
 
     def read_positions(self) -> dict[str, float]:
         if self.mini is None or self._lost:
@@ -293,12 +294,14 @@ def _present(mini) -> dict[str, float]:
 
 class _Attempt:
     """One reconnect attempt in a thread: a new SDK client that has the present pose (the
-    controller resyncs from it), or None. Bounded: connect timeout + ``FIRST_STATE_S``."""
+    controller resyncs from it) once the daemon plays no move of its own, or None. Bounded:
+    connect timeout + ``MOVE_WAIT_S`` + ``FIRST_STATE_S``."""
 
     def __init__(self, factory, host: str, port: int) -> None:
         self.mini = None
         self.done = threading.Event()
-        self.abandoned = False
+        self._lock = threading.Lock()
+        self._abandoned = False
         self._factory, self._host, self._port = factory, host, port
         threading.Thread(target=self._run, name="reachy-mini-reconnect", daemon=True).start()
 
@@ -306,6 +309,12 @@ class _Attempt:
         mini = None
         try:
             mini = self._factory(self._host, self._port, RECONNECT_CONNECT_S)
+            host = f"[{self._host}]" if ":" in self._host else self._host
+            deadline = time.monotonic() + MOVE_WAIT_S
+            while http_json(f"http://{host}:{self._port}/api/move/running"):
+                if time.monotonic() > deadline:
+                    raise TimeoutError("the daemon's own move did not end")
+                time.sleep(0.1)
             deadline = time.monotonic() + FIRST_STATE_S
             while not _present(mini):
                 if time.monotonic() > deadline:
@@ -314,11 +323,18 @@ class _Attempt:
         except Exception:  # not up yet (refused, not ready, timed out)
             _disconnect(mini)
             mini = None
-        if self.abandoned:  # the bus closed meanwhile
-            _disconnect(mini)
-            mini = None
-        self.mini = mini
-        self.done.set()
+        with self._lock:
+            drop = mini if self._abandoned else None  # the bus closed meanwhile
+            self.mini = None if self._abandoned else mini
+            self.done.set()
+        _disconnect(drop)
+
+    def abandon(self) -> None:
+        """The bus closes: a client this attempt made (or makes later) is disconnected."""
+        with self._lock:
+            self._abandoned = True
+            mini, self.mini = self.mini, None
+        _disconnect(mini)
 
 
 def _disconnect(mini) -> None:
