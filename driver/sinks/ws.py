@@ -259,7 +259,7 @@ class WebSocketSink:
     def write(self, frame: MotionFrame) -> None:
         """Hand ``frame`` to the server thread; never blocks on clients."""
         self.frames_in += 1
-        if not self._server.running or not self._clients:
+        if not self._server.serving or not self._clients:
             return
         robots = None
         if self.robot_sinks:

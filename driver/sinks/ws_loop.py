@@ -38,6 +38,11 @@ class LoopThread:
         """True from ``start`` until a ``stop`` that joined the thread."""
         return self._thread is not None
 
+    @property
+    def serving(self) -> bool:
+        """True while the loop runs (from just before ``main`` starts until it has returned)."""
+        return self._loop is not None
+
     def start(self, main: Main, timeout_s: float, join_s: float) -> None:
         """Run ``main`` in the thread and wait up to ``timeout_s`` for it to call ``ready()``.
 

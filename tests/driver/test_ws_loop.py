@@ -21,12 +21,13 @@ async def _serve_until_stopped(stop: asyncio.Event, ready) -> None:
 
 def test_start_call_soon_stop():
     lt = LoopThread("t-loop")
+    assert not lt.serving
     lt.start(_serve_until_stopped, JOIN_S, JOIN_S)
-    assert lt.running
+    assert lt.running and lt.serving
     ran = threading.Event()
     assert lt.call_soon(ran.set)
     assert ran.wait(JOIN_S)
-    assert lt.stop(JOIN_S) and not lt.running
+    assert lt.stop(JOIN_S) and not lt.running and not lt.serving
     assert lt.stop(JOIN_S)  # idempotent
     assert not lt.call_soon(ran.set)  # the loop is gone
 
