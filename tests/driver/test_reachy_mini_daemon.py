@@ -619,3 +619,117 @@ def test_a_daemon_that_restarts_is_reconnected_and_driven_on_from_its_present_po
     assert stats["acceleration_violations"] <= stats["resyncs"] == len(rm.AXES)
     assert stats["torque_off"] is True
     assert "reconnected; continuing from the present pose" in out, out[-3000:]
+
+
+class Forwarder(threading.Thread):
+    """A TCP port that refuses (accepts and closes) until ``to(port)``, then forwards every
+    connection there: what the stream reaches after its daemon died, under the test's control."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(daemon=True)
+        self.srv = socket.socket()
+        self.srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.srv.bind(("127.0.0.1", port))
+        self.srv.listen(16)
+        self.srv.settimeout(0.2)
+        self.target: int | None = None
+        self.stop_evt = threading.Event()
+
+    def to(self, port: int) -> None:
+        self.target = port
+
+    def run(self) -> None:
+        while not self.stop_evt.is_set():
+            try:
+                c, _ = self.srv.accept()
+            except OSError:
+                continue
+            if self.target is None:
+                c.close()
+                continue
+            try:
+                u = socket.create_connection(("127.0.0.1", self.target), timeout=2)
+            except OSError:
+                c.close()
+                continue
+            for a, b in ((c, u), (u, c)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pipe(a: socket.socket, b: socket.socket) -> None:
+        a.settimeout(None)
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (a, b):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self.stop_evt.set()
+        self.join(2)
+        self.srv.close()
+
+
+def test_a_reconnect_waits_for_the_daemons_own_move_and_resumes_where_it_left_the_head(tmp_path):
+    """The new daemon is playing a move of its own when the stream reaches it (a restarted
+    daemon's wake-up): targets would be ignored until it ends, so the sink resumes only then,
+    from where the move left the head (no jump from the pose it had when the link came back)."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    first = Daemon(tmp_path / "a")
+    second = fwd = obs = None
+    cmd = [PY, "-c", RESTART, str(ROOT), str(first.port), str(TAKE), str(DAEMON_START_S)]
+    p = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
+    )
+    try:
+        assert p.stdout.readline().strip() == "PLAYING", p.stderr.read()[-3000:]
+        assert _moving(first, first.present(), 60)
+        first.proc.kill()
+        first.proc.wait(10)
+        fwd = Forwarder(first.port)  # the stream's attempts fail here until the move has begun
+        fwd.start()
+        second = Daemon(tmp_path / "b")
+        move = {"head_pose": {"x": 0, "y": 0, "z": 0, "roll": 0.2, "pitch": -0.25, "yaw": 0.5},
+                "antennas": [-1.0, 1.0], "body_yaw": 0.0, "duration": 3.0}  # fmt: skip
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{second.port}/api/move/goto",
+            data=json.dumps(move).encode(),
+            method="POST",
+            headers={"Content-Type": "application/json"},
+        )
+        urllib.request.urlopen(req, timeout=5).close()
+        obs = Observer(second.port)
+        obs.start()
+        fwd.to(second.port)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and _get(second.port, "/api/move/running"):
+            time.sleep(0.05)
+        moved_to = second.present()  # where the daemon's move left the head
+        assert _moving(second, moved_to, DAEMON_START_S), "the stream did not drive the new daemon"
+        time.sleep(1.0)
+        out, err = p.communicate("\n", timeout=60)
+        t, q = obs.finish()
+        _at_neutral(second)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        if obs is not None:
+            obs.stop_evt.set()
+        if fwd is not None:
+            fwd.close()
+        first.stop()
+        if second is not None:
+            second.stop()
+    assert p.returncode == 0, err[-3000:]
+    _check_targets(t, q)  # the daemon's move, then ours from where it ended: no jump anywhere
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["recoveries"].get("reconnect") == 1 and stats["limit_violations"] == 0
+    assert stats["velocity_violations"] == 0
