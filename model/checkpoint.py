@@ -69,6 +69,7 @@ def state_sha256(states: dict[str, dict[str, torch.Tensor]]) -> str:
 
 
 def tensor_sha256(t: torch.Tensor) -> str:
+    """SHA-256 (hex) of ``t``'s values as contiguous float32 (dtype and device do not matter)."""
     return hashlib.sha256(t.detach().cpu().contiguous().to(torch.float32).numpy().tobytes()).hexdigest()
 
 

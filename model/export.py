@@ -246,6 +246,7 @@ class DecoderStepGraph(nn.Module):
         self.vqvae = vqvae
 
     def forward(self, codes: torch.Tensor, cache: torch.Tensor):
+        """See the class docstring."""
         return self.vqvae.decode_step(self.vqvae.embed(codes), cache)
 
 
@@ -257,6 +258,7 @@ class GPGraph(nn.Module):
         self.gp = gp
 
     def forward(self, points: torch.Tensor):
+        """See the class docstring."""
         out = self.gp(points)
         return out["poses"], out["trans"]
 
@@ -269,6 +271,7 @@ class FaceStepGraph(nn.Module):
         self.face = face
 
     def forward(self, mfcc: torch.Tensor, speaker: torch.Tensor, cache: torch.Tensor):
+        """See the class docstring."""
         return self.face.step(mfcc, speaker, cache)
 
 

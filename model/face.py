@@ -70,6 +70,7 @@ class FaceConfig:
             )
 
     def to_dict(self) -> dict:
+        """The fields as a plain dict (saved in checkpoints)."""
         return asdict(self)
 
 
@@ -87,9 +88,11 @@ class MfccCausalEncoder(nn.Module):
         return ((mfcc - self.mfcc_mean) / self.mfcc_std).transpose(1, 2)  # (B, F, T)
 
     def forward(self, mfcc: torch.Tensor) -> torch.Tensor:
+        """MFCC (B, T, F) -> (B, W, T), the whole sequence from a zero history."""
         return self.stack(F.silu(self.inp(self._norm(mfcc))))
 
     def step(self, mfcc: torch.Tensor, cursor: CacheCursor) -> torch.Tensor:
+        """The next n MFCC frames (B, n, F) -> (B, W, n); the convs' states through ``cursor``."""
         return self.stack.step(F.silu(self.inp.step(self._norm(mfcc), cursor)), cursor)
 
 
@@ -154,11 +157,14 @@ class Wav2Vec2Encoder(nn.Module):
         self.adapt = nn.Sequential(*blocks)
 
     def train(self, mode: bool = True):
+        """Set the training mode of the adapter; the frozen wav2vec2 always stays in eval mode."""
         super().train(mode)
         self.wav2vec2.eval()  # frozen: no dropout, whatever the mode
         return self
 
     def forward(self, audio: torch.Tensor, num_frames: int) -> torch.Tensor:
+        """Audio (B, S) at 16 kHz -> features (B, W, num_frames), wav2vec2's 50 Hz frames
+        linearly resampled to ``num_frames``. Not causal: each clip is normalised as a whole."""
         # Per-clip zero mean / unit variance, as wav2vec2 feature extractors do.
         x = (audio - audio.mean(-1, keepdim=True)) / (audio.std(-1, keepdim=True) + 1e-7)
         with torch.no_grad():
@@ -211,6 +217,8 @@ class FaceGenerator(nn.Module):
         return {k: v for k, v in self.state_dict().items() if not k.startswith(FROZEN_PREFIX)}
 
     def load_persistent_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Load ``persistent_state_dict``'s form; raises ``InputError`` when keys are missing or
+        unexpected (the frozen wav2vec2 weights excepted)."""
         missing, unexpected = self.load_state_dict(state, strict=False)
         missing = [k for k in missing if not k.startswith(FROZEN_PREFIX)]
         if missing or unexpected:
@@ -233,6 +241,9 @@ class FaceGenerator(nn.Module):
         audio: torch.Tensor | None = None,
         num_frames: int | None = None,
     ) -> dict[str, torch.Tensor]:
+        """speaker (B,) -> {"jaw": (B, T, 3) axis-angle, "expressions": (B, T, 100)} (see the
+        class docstring for the inputs). Raises ``InputError`` when the encoder's input is missing
+        or has the wrong shape."""
         if self.cfg.encoder == "mfcc":
             if mfcc is None or mfcc.ndim != 3 or mfcc.shape[-1] != self.cfg.mfcc_dim:
                 shape = None if mfcc is None else tuple(mfcc.shape)

@@ -45,6 +45,7 @@ class GPConfig:
             raise InputError(f"gp.blocks must be >= 0, got {self.blocks}")
 
     def to_dict(self) -> dict:
+        """The fields as a plain dict (saved in checkpoints)."""
         return asdict(self)
 
 
@@ -86,11 +87,13 @@ class PointsToSMPLX(nn.Module):
     def set_normalization(
         self, point_mean: torch.Tensor, point_std: torch.Tensor, trans_y_mean: float
     ) -> None:
+        """Set the buffers: point_mean (P*3,), point_std () (the VQ-VAE's), trans_y_mean in metres."""
         self.point_mean.copy_(point_mean)
         self.point_std.copy_(point_std)
         self.trans_y_mean.fill_(float(trans_y_mean))
 
     def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        """See the class docstring; each frame independently. ``InputError`` on another shape."""
         p = self.cfg.num_points
         if points.ndim != 4 or points.shape[2:] != (p, 3):
             raise InputError(f"G_P points must be (B, T, {p}, 3), got {tuple(points.shape)}")

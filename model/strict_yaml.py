@@ -57,6 +57,8 @@ class StrictLoader(yaml.SafeLoader):
     # -- composing: depth, alias expansion, duplicate keys ------------------------------------
 
     def compose_node(self, parent, index):
+        """PyYAML's hook, plus: refuse recursive aliases, nesting over MAX_DEPTH and documents
+        that expand past MAX_EXPANDED_NODES values (``StrictYamlError`` at the node)."""
         if self.check_event(yaml.AliasEvent):
             event = self.peek_event()
             target = self.anchors.get(event.anchor)
@@ -99,6 +101,7 @@ class StrictLoader(yaml.SafeLoader):
             )
 
     def compose_mapping_node(self, anchor):
+        """PyYAML's hook, plus: refuse a key that appears twice in one mapping, naming both places."""
         node = super().compose_mapping_node(anchor)
         seen: dict[tuple[str, str], yaml.Node] = {}
         for key, _ in node.value:
@@ -121,6 +124,7 @@ class StrictLoader(yaml.SafeLoader):
     # -- constructing: numbers whose YAML 1.1 reading is a trap -------------------------------
 
     def construct_yaml_int(self, node):
+        """PyYAML's int, but a base-60 (``1:30``) or leading-zero octal (``010``) number is refused."""
         text = node.value.replace("_", "")
         digits = text.lstrip("+-")
         value = super().construct_yaml_int(node)
@@ -131,6 +135,7 @@ class StrictLoader(yaml.SafeLoader):
         return value
 
     def construct_yaml_float(self, node):
+        """PyYAML's float, but a base-60 number (``1:30.5``) is refused."""
         if ":" in node.value:
             value = super().construct_yaml_float(node)
             self._refuse(node, f"{node.value} is a base-60 number in YAML 1.1 (= {value})")

@@ -52,6 +52,7 @@ class TorchRunner:
         return tuple(self._np(s) for s in state) if isinstance(state, tuple) else self._np(state)
 
     def translator_step(self, mfcc_window, speaker, prev_code, state, cos, sin):
+        """One translator window: (logits (num_codes,), new state); see ``Runner.translator_step``."""
         torch = self._torch
         with torch.no_grad():
             logits, state = self.translator.step(
@@ -65,12 +66,14 @@ class TorchRunner:
         return self._np(logits)[0], self._state_np(state)
 
     def translator_warmup(self, mfcc_window, state):
+        """The state with only the conv encoder's cache advanced; see ``Runner.translator_warmup``."""
         torch = self._torch
         with torch.no_grad():
             state = self.translator.warmup_step(self._t(mfcc_window, torch.float32)[None], self._state(state))
         return self._state_np(state)
 
     def decode(self, codes, cache):
+        """codes (n,) -> (points (n * w_m, P, 3) m, new cache); see ``Runner.decode``."""
         torch = self._torch
         with torch.no_grad():
             emb = self.vqvae.embed(self._t(np.asarray(codes, np.int64).reshape(1, -1), torch.long))
@@ -78,12 +81,14 @@ class TorchRunner:
         return self._np(points)[0], self._np(cache)
 
     def points_to_smplx(self, points):
+        """points (T, P, 3) -> (poses (T, 165) rad, trans (T, 3) m); see ``Runner.points_to_smplx``."""
         torch = self._torch
         with torch.no_grad():
             out = self.gp(self._t(points, torch.float32)[None])
         return self._np(out["poses"])[0], self._np(out["trans"])[0]
 
     def face(self, mfcc, speaker, cache):
+        """MFCC frames (T, F) -> (jaw (T, 3), expressions (T, 100), new cache); see ``Runner.face``."""
         torch = self._torch
         with torch.no_grad():
             jaw, expressions, cache = self.face_model.step(

@@ -120,6 +120,7 @@ class PointsConfig:
 
     @property
     def num_points(self) -> int:
+        """P: surface points + keypoint joints."""
         return self.num_surface + len(KEYPOINT_JOINTS)
 
 
@@ -137,6 +138,7 @@ class ModelConfig:
     source: str = ""
 
     def with_speakers(self, n: int) -> ModelConfig:
+        """A copy whose translator and face have ``n`` speaker embeddings."""
         return dataclasses.replace(
             self,
             translator=dataclasses.replace(self.translator, num_speakers=n),
@@ -144,6 +146,7 @@ class ModelConfig:
         )
 
     def to_dict(self) -> dict:
+        """The sizes as plain dicts, one per part (``model_config_from_dict`` reads them back)."""
         return {
             "points": dataclasses.asdict(self.points),
             "features": self.features.to_dict(),
@@ -350,9 +353,11 @@ class Recipe:
     source: str = ""
 
     def stage(self, name: str) -> StageTrain:
+        """The settings of stage ``name`` (one of ``STAGES``)."""
         return getattr(self, name)
 
     def to_dict(self) -> dict:
+        """The whole recipe as plain dicts (stored in checkpoints; ``recipe_from_dict`` reads it back)."""
         return {
             "model": self.model.to_dict(),
             "data": dataclasses.asdict(self.data),
