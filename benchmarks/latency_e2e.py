@@ -22,7 +22,13 @@ with and without ``gc.freeze()`` (which the live path applies).
 rows; ``--old-model DIR`` for the old row (default: the bundled model for both).
 
     python benchmarks/latency_e2e.py [--seconds 20] [--rows old new new_block10]
-        [--model DIR] [--old-model DIR] [--delay-ms auto|MS]
+        [--model DIR] [--old-model DIR] [--delay-ms auto|MS] [--audio mic[:NAME] | --virtual-mic]
+
+``--audio mic[:NAME]`` takes a live microphone instead of the paced file (the sound time of a
+frame is then its audio on the ADC-timed clock, so the device's buffering counts);
+``--virtual-mic`` starts the tests' private PulseAudio (tests/fakes/pulse.py) and feeds the
+speech into its virtual microphone in real time (a 48 kHz source through ALSA -> PulseAudio), which is
+how the live-mic figures in the README were measured.
 
 Goal (issue #12 item 5): sound -> bus write p50 <= 180 ms, p99 <= 220 ms.
 """
@@ -71,7 +77,14 @@ def looped_speech(seconds: float, out_dir: Path) -> Path:
 
 
 def run_row(
-    name: str, *, seconds: float, block_ms: float, delay_ms: str, model: str | None, speech: Path
+    name: str,
+    *,
+    seconds: float,
+    block_ms: float,
+    delay_ms: str,
+    model: str | None,
+    speech: Path,
+    audio_spec: str | None = None,
 ) -> dict:
     from speechact.driver import sync
     from speechact.driver.audio import FileAudioSource
@@ -83,7 +96,12 @@ def run_row(
 
     runner = open_runner(Path(model) if model else None, threads=1)
     engine = MotionEngine(runner)
-    audio = FileAudioSource(speech, block_ms, realtime=True)
+    if audio_spec is None:
+        audio = FileAudioSource(speech, block_ms, realtime=True)
+    else:  # a live microphone: sound times from PortAudio's ADC times (device buffering included)
+        from speechact.driver.audio import open_audio_source
+
+        audio = open_audio_source(audio_spec, block_ms)
     args = argparse.Namespace(delay_ms=delay_ms, play=False, play_device=None)
     session = sync.session_from_args(
         args, engine, block_ms=block_ms, paced=True, play_auto=False, out=sys.stderr
@@ -112,6 +130,8 @@ def run_row(
         "row": name,
         "model": model or "bundled",
         "framing": runner.meta.features.framing,
+        "audio": "file (paced)" if audio_spec is None else audio_spec,
+        "input_latency_ms": stats["source"].get("audio", {}).get("input_latency_ms"),
         "block_ms": block_ms,
         "delay_ms": delay_ms,
         "playback_delay_ms": stats.get("playback_delay_ms"),
@@ -168,6 +188,35 @@ ROWS = {
 }
 
 
+def _rows(a, speech: Path, virtual) -> list[dict]:
+    out = []
+    for name in a.rows:
+        cfg = ROWS[name]
+        feed = None
+        if virtual is not None:  # the speech from its start for every row, fed before the mic opens
+            feed = virtual.feed(speech)
+            time.sleep(0.3)
+        t = time.monotonic()
+        try:
+            row = run_row(
+                name,
+                seconds=a.seconds,
+                block_ms=cfg["block_ms"],
+                delay_ms=a.delay_ms if cfg["new"] else cfg["delay_ms"],
+                model=a.model if cfg["new"] else a.old_model,
+                speech=speech,
+                audio_spec=a.audio,
+            )
+        finally:
+            if feed is not None:
+                feed.terminate()
+                feed.wait(timeout=5)
+        row["wall_s"] = time.monotonic() - t
+        print(json.dumps(row), flush=True)
+        out.append(row)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="stream length per row (default 20 s)")
@@ -175,26 +224,38 @@ def main() -> int:
     ap.add_argument("--model", help="exported model for the new rows (default: bundled)")
     ap.add_argument("--old-model", help="exported model for the old row (default: bundled)")
     ap.add_argument("--delay-ms", default="auto", help="L for the new rows: auto (default) or MS")
+    ap.add_argument(
+        "--audio",
+        metavar="mic[:NAME|INDEX]",
+        help="a live microphone instead of the paced file (speak into it; the sound times come "
+        "from PortAudio's ADC times, so the device's buffering counts)",
+    )
+    ap.add_argument(
+        "--virtual-mic",
+        action="store_true",
+        help="start a private PulseAudio (tests/fakes/pulse.py: pulseaudio, pulseaudio-utils, "
+        "libasound2-plugins) whose virtual microphone hears the speech in real time, and use it "
+        "as --audio",
+    )
     a = ap.parse_args()
     import tempfile
 
     tmp = tempfile.TemporaryDirectory(prefix="latency-e2e-")
     speech = looped_speech(a.seconds, Path(tmp.name))
-    out = []
-    for name in a.rows:
-        cfg = ROWS[name]
-        t = time.monotonic()
-        row = run_row(
-            name,
-            seconds=a.seconds,
-            block_ms=cfg["block_ms"],
-            delay_ms=a.delay_ms if cfg["new"] else cfg["delay_ms"],
-            model=a.model if cfg["new"] else a.old_model,
-            speech=speech,
-        )
-        row["wall_s"] = time.monotonic() - t
-        print(json.dumps(row), flush=True)
-        out.append(row)
+    virtual = None
+    if a.virtual_mic:
+        sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+        from tests.fakes.pulse import VirtualAudio
+
+        virtual = VirtualAudio(Path(tmp.name) / "pulse")
+        virtual.start()
+        virtual.activate()
+        a.audio = f"mic:{virtual.mic}"
+    try:
+        out = _rows(a, speech, virtual)
+    finally:
+        if virtual is not None:
+            virtual.stop()
     summary = {
         "goal": {"p50_ms": GOAL_P50_MS, "p99_ms": GOAL_P99_MS},
         "sound_to_bus_ms": {r["row"]: r["sound_to_bus_ms"] for r in out},
