@@ -16,6 +16,10 @@ notes when each frame arrives. Then:
   (drained, not cut) and the process exits 0; on SIGINT it exits 130 within a bounded time,
   with the playback's stats and nothing left playing.
 
+Below those, the timing of a microphone or a speaker that is not at 16 kHz (soxr resamples, and
+its streaming filter holds back 6-26 ms of output): a mic block is timed from when its last
+sample was heard, and a playback block is placed at its due time, through the resampler.
+
 Every wait is bounded (subprocess timeouts, joins with timeouts).
 """
 
