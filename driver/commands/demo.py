@@ -165,27 +165,29 @@ def run(args) -> int:
     runner = open_runner(Path(args.model) if args.model else None, threads=1)
     engine = MotionEngine(runner, expressiveness=args.expressiveness)
     audio = open_audio_source(audio_spec, BLOCK_MS, realtime=not args.fast)
-    record = Path(args.record).resolve()
-    sinks: list = [NpzRecorder(record)]
-    robot, cleanup = make_robot_sink(bundled_robot(), bus_spec="mock")
-    sinks.append(robot)
-    if not args.no_viewer:
-        from speechact.driver.sinks.avatar import VIEWER_DIR
-        from speechact.driver.sinks.ws import WebSocketSink
-
-        port = args.port
-        if port is None:
-            port = DEFAULT_PORT if _free(DEFAULT_PORT) else 0  # 0: the sink picks a free port and prints it
-        viewer = WebSocketSink(
-            "127.0.0.1",
-            port,
-            name="viewer",
-            option="--port",  # the demo's own option: errors (port in use) name it
-            static_dir=VIEWER_DIR,
-            robot_sinks=[robot],
-        )
-        sinks.append(viewer)
+    cleanup = None
     try:
+        record = Path(args.record).resolve()
+        sinks: list = [NpzRecorder(record)]
+        robot, cleanup = make_robot_sink(bundled_robot(), bus_spec="mock")
+        sinks.append(robot)
+        if not args.no_viewer:
+            from speechact.driver.sinks.avatar import VIEWER_DIR
+            from speechact.driver.sinks.ws import WebSocketSink
+
+            port = args.port
+            if port is None:
+                # 0: the sink picks a free port and prints it
+                port = DEFAULT_PORT if _free(DEFAULT_PORT) else 0
+            viewer = WebSocketSink(
+                "127.0.0.1",
+                port,
+                name="viewer",
+                option="--port",  # the demo's own option: errors (port in use) name it
+                static_dir=VIEWER_DIR,
+                robot_sinks=[robot],
+            )
+            sinks.append(viewer)
         session = sync.session_from_args(
             args,
             engine,
@@ -194,7 +196,9 @@ def run(args) -> int:
             released=sinks[2:],  # the viewer: presented at due_s; the recorder and robot take frames at once
             play_auto=True,
         )
-    except BaseException:
+    except BaseException:  # nothing has streamed: close what was opened, in reverse
+        if cleanup is not None:
+            cleanup()
         audio.close()
         raise
     source = EngineSource(audio if session is None else session.tap(audio), engine)

@@ -159,7 +159,11 @@ def run(args) -> int:
     if args.motion and (args.play or args.play_device):
         raise InputError("--play plays the input audio: it needs --audio, not --motion")
     source = build_source(args)
-    sinks, avatars = build_sinks(args)
+    try:
+        sinks, avatars = build_sinks(args)
+    except BaseException:
+        source.close()  # a bad sink option: the microphone (or file) opened above is closed
+        raise
     if args.motion:  # a replayed recording has no audio to keep in sync with
         return finish(args, sinks, _run(args, source, sinks, None))
     return stream_engine(args, source, sinks, avatars, block_ms=args.block_ms, play_auto=False)
