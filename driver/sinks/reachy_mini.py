@@ -68,6 +68,7 @@ RECONNECT_TIMEOUT_S = 15.0  # ... for this long (a daemon restart), then the str
 RECONNECT_CONNECT_S = 2.0  # one attempt's connect timeout (the control loop waits for it)
 FIRST_STATE_S = 2.0  # after a reconnect: how long to wait for the daemon's first present pose
 MOVE_WAIT_S = 8.0  # ... and for a move of its own to end (a restarted daemon's wake-up)
+MOVE_POLL_S = 0.2  # how often a running stream asks the daemon whether it plays a move of its own
 GUARD_EASE_MAX_S = 5.0  # the guard's ease to the init pose lasts at most this (unless limits need more)
 GUARD_FIRE_TIMEOUT_S = 20.0  # how long close() waits for a fired guard (its own steps are bounded)
 INSTALL_HINT = (
@@ -107,6 +108,11 @@ class ReachyMiniBus(Bus):
     the motors on again if they were (the SDK pins the targets to the present pose first) and
     hands every axis back to the controller, which continues from that pose at rest within the
     limits (no jump to where the lost link left the command).
+
+    While the daemon plays a move of its own (its dashboard, another app's ``goto``: the daemon
+    ignores our targets meanwhile; a thread asks ``/api/move/running`` every ``MOVE_POLL_S``),
+    ``poll`` hands every axis back at each tick, so the controller's command follows the head;
+    when the move ends our targets take over from where it left the head, not with a jump.
     """
 
     kind = "reachy-mini"
@@ -141,6 +147,10 @@ class ReachyMiniBus(Bus):
         self.mini = None
         self._lost = False
         self._attempt: _Attempt | None = None
+        self.daemon_move = False  # the daemon plays a move of its own (``_watch_moves``)
+        self._held = False
+        self._watcher: threading.Thread | None = None
+        self._watch_stop = threading.Event()
         self._torque_on = False
         self.servo_ids = ()  # no servo ids: the daemon addresses the motors
 
@@ -158,12 +168,27 @@ class ReachyMiniBus(Bus):
             ) from None
         self._lost = False
         self._reconnect.back()
+        self._watch_stop.clear()
+        if self._watcher is None or not self._watcher.is_alive():
+            self._watcher = threading.Thread(target=self._watch_moves, name="reachy-mini-moves", daemon=True)
+            self._watcher.start()
+
+    def _watch_moves(self) -> None:
+        """Whether the daemon plays a move of its own (``daemon_move``), every ``MOVE_POLL_S``."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        url = f"http://{host}:{self.port}/api/move/running"
+        while not self._watch_stop.wait(MOVE_POLL_S):
+            try:
+                self.daemon_move = bool(http_json(url))
+            except (OSError, ValueError):
+                self.daemon_move = False  # no answer: the link's own loss handling decides
 
     def close(self) -> None:
         """Disconnect; motors off first if they are still on (an open() cut short, e.g. by Ctrl-C
         between motors-on and the control thread's start: the thread's own torque-off never ran)."""
         if self.mini is not None and self._torque_on and not self._lost:
             self.set_torque(False)
+        self._watch_stop.set()
         mini, self.mini = self.mini, None
         _disconnect(mini)
         attempt, self._attempt = self._attempt, None
@@ -195,10 +220,22 @@ class ReachyMiniBus(Bus):
         self._lost = True
 
     def poll(self, now_s: float) -> list[str]:
-        """While the link is lost: a reconnect attempt when one is due, in a thread (the control
-        loop keeps its rate); raises ``BusDisconnected`` once the link has been gone longer than
-        ``reconnect_timeout_s``; returns every axis once a new link has the present pose."""
-        if not self._lost or self.mini is None:
+        """Every axis while the daemon plays a move of its own and once after it (resync from
+        the head). While the link is lost: a reconnect attempt when one is due, in a thread (the
+        control loop keeps its rate); raises ``BusDisconnected`` once the link has been gone longer
+        than ``reconnect_timeout_s``; returns every axis once a new link has the present pose."""
+        if self.mini is None:
+            return []
+        if not self._lost:
+            if self.daemon_move:  # our targets are ignored: follow the head (resync every tick)
+                if not self._held:
+                    self._held = True
+                    self.log.info("daemon_move", None, f"{self.where}: the daemon plays a move of its own")
+                return list(AXES)
+            if self._held:
+                self._held = False
+                self.log.info("daemon_move", None, f"{self.where}: its move ended; continuing from there")
+                return list(AXES)
             return []
         r = self._reconnect
         attempt = self._attempt

@@ -676,6 +676,59 @@ class Forwarder(threading.Thread):
         self.srv.close()
 
 
+def _post_goto(port: int, move: dict) -> None:
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{port}/api/move/goto",
+        data=json.dumps(move).encode(),
+        method="POST",
+        headers={"Content-Type": "application/json"},
+    )
+    urllib.request.urlopen(req, timeout=5).close()
+
+
+GOTO = {"head_pose": {"x": 0, "y": 0, "z": 0, "roll": 0.2, "pitch": -0.25, "yaw": 0.5},
+        "antennas": [-1.0, 1.0], "body_yaw": 0.0, "duration": 3.0}  # fmt: skip
+
+
+def test_a_move_of_the_daemons_own_mid_stream_is_followed_and_resumed_from_without_a_jump(daemon):
+    """Someone plays a move on the daemon (its dashboard, another app) while we stream: the
+    daemon ignores our targets meanwhile; our command follows the head, and when the move ends
+    our targets continue from where it left the head (read from outside: no jump)."""
+    cmd = [PY, "-c", RESTART, str(ROOT), str(daemon.port), str(TAKE), "5"]
+    p = subprocess.Popen(
+        cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
+    )
+    obs = None
+    try:
+        assert p.stdout.readline().strip() == "PLAYING", p.stderr.read()[-3000:]
+        assert _moving(daemon, daemon.present(), 60)
+        obs = Observer(daemon.port)
+        obs.start()
+        time.sleep(0.5)
+        _post_goto(daemon.port, GOTO)
+        time.sleep(0.5)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and _get(daemon.port, "/api/move/running"):
+            time.sleep(0.05)
+        time.sleep(1.5)
+        out, err = p.communicate("\n", timeout=60)
+        t, q = obs.finish()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        if obs is not None:
+            obs.stop_evt.set()
+    assert p.returncode == 0, err[-3000:]
+    _check_targets(t, q)  # ours, the daemon's move, ours again from where it ended
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["limit_violations"] == 0 and stats["velocity_violations"] == 0
+    assert stats["resyncs"] >= len(rm.AXES)
+    assert "the daemon plays a move of its own" in out and "its move ended" in out, out[-3000:]
+    _at_neutral(daemon)
+    assert daemon.motors() == "disabled"
+
+
 def test_a_reconnect_waits_for_the_daemons_own_move_and_resumes_where_it_left_the_head(tmp_path):
     """The new daemon is playing a move of its own when the stream reaches it (a restarted
     daemon's wake-up): targets would be ignored until it ends, so the sink resumes only then,
@@ -696,15 +749,7 @@ def test_a_reconnect_waits_for_the_daemons_own_move_and_resumes_where_it_left_th
         fwd = Forwarder(first.port)  # the stream's attempts fail here until the move has begun
         fwd.start()
         second = Daemon(tmp_path / "b")
-        move = {"head_pose": {"x": 0, "y": 0, "z": 0, "roll": 0.2, "pitch": -0.25, "yaw": 0.5},
-                "antennas": [-1.0, 1.0], "body_yaw": 0.0, "duration": 3.0}  # fmt: skip
-        req = urllib.request.Request(
-            f"http://127.0.0.1:{second.port}/api/move/goto",
-            data=json.dumps(move).encode(),
-            method="POST",
-            headers={"Content-Type": "application/json"},
-        )
-        urllib.request.urlopen(req, timeout=5).close()
+        _post_goto(second.port, GOTO)
         obs = Observer(second.port)
         obs.start()
         fwd.to(second.port)
