@@ -32,6 +32,9 @@ process dies without releasing it, the guard eases the head to the init pose thr
 HTTP API and turns the motors off there (confirmed from ``/api/motors/status``). ``close()``
 releases it after its own shutdown, or fires it when its own motors-off could not be sent (the
 SDK link lost, the daemon perhaps still there).
+
+A lost link (a daemon restart) is retried for ``RECONNECT_TIMEOUT_S`` and resumed from the new
+daemon's present pose; a move the daemon plays itself is followed, not fought (``ReachyMiniBus``).
 """
 
 from __future__ import annotations
