@@ -48,7 +48,7 @@ Rows (``"runner"``):
   32 ms window, as before) and ``MotionEngine`` (now), paced and unpaced, --cost-s of speech
   per repeat, alternating for --cost-repeats repeats; medians of this thread's CPU time
   (``cpu_rtf``, per stage per window) and ``ratio`` = after / before; ``frames_identical``:
-  the two give the same frames and codes, bit for bit.
+  the two give the same frames and codes, bit for bit. (The frame building is today's in both.)
 
 ``--models`` takes size names or paths to model-size YAML files (e.g. a paper-size variant with
 fewer RetNet layers); each row names the translator (audio encoder, onset, layers x width x heads).
