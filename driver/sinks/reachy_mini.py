@@ -73,7 +73,7 @@ FIRST_STATE_S = 2.0  # after a reconnect: how long to wait for the daemon's firs
 MOVE_WAIT_S = 8.0  # ... and for a move of its own to end (a restarted daemon's wake-up)
 MOVE_POLL_S = 0.2  # how often a running stream asks the daemon whether it plays a move of its own
 GUARD_EASE_MAX_S = 5.0  # the guard's ease to the init pose lasts at most this (unless limits need more)
-GUARD_FIRE_TIMEOUT_S = 20.0  # how long close() waits for a fired guard (its own steps are bounded)
+GUARD_FIRE_TIMEOUT_S = 25.0  # how long close() waits for a fired guard (its own steps: <= ~21 s)
 INSTALL_HINT = (
     "the Reachy Mini SDK is not installed: pip install 'speechact[reachy]' (on Debian/Ubuntu first "
     "apt install python3-gi gir1.2-gst-plugins-base-1.0 and use a venv made with "
