@@ -272,6 +272,7 @@ def test_live_mic_monitor_plays_the_voice_delayed_by_l_with_the_frames(devices, 
     gaps = np.diff(frames[:, 1])
     assert np.mean(gaps < 0.25 * FRAME_S) < 0.25, np.round(gaps * 1e3).tolist()
     # sound vs frames: the same audio time, heard and shown within the two measurements' errors
+    print(f"sound p50 {1e3 * np.median(sound_err[peaks > 0.9]):.1f} ms, frames p50 {fr['p50']:.1f} ms")
     assert abs(np.median(sound_err[peaks > 0.9]) - np.median(frame_err)) < MIC_TOLERANCE_S
 
     # 3. The end of --duration: the last audio was played out (the process waited for it: it
@@ -315,6 +316,7 @@ def test_ctrl_c_stops_the_live_monitor_promptly_and_closes_the_output(devices, s
     play = s["sync"]["playback"]
     # What was heard before Ctrl-C is still played (L of it was on its way), then the output
     # closes: the process is gone within L + the device's buffer + CLOSE_S.
+    print(f"SIGINT -> exit {exited - sent:.2f} s")
     assert exited - sent < L + CLOSE_S, exited - sent
     _all_played(play)
     assert play["pushed_s"] > 0.9
