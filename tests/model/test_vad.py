@@ -249,6 +249,31 @@ def test_the_k_windows_graph_gives_the_shipped_graphs_probabilities(backend, spe
     )
 
 
+def test_without_onnx_the_detector_calls_the_shipped_graph_with_the_same_probabilities(speech, tmp_path):
+    """``onnx`` builds the k-windows graph; where it is not installed the detector falls back to
+    the shipped graph once per window: the same probabilities, bit for bit."""
+    x = speech[:32_000]
+    np.save(tmp_path / "speech.npy", x)
+    code = (
+        "import sys\n"
+        "class BlockOnnx:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'onnx' or name.startswith('onnx.'):\n"
+        "            raise ImportError('onnx is blocked in this test')\n"
+        "sys.meta_path.insert(0, BlockOnnx())\n"
+        "import numpy as np\n"
+        "from speechact.model import vad\n"
+        "b = vad.SileroOnnxBackend()\n"
+        "assert not b.specialised\n"
+        f"p = vad.speech_probabilities(np.load({str(tmp_path / 'speech.npy')!r}), b)\n"
+        "np.save(sys.argv[1], p)\n"
+    )
+    out = tmp_path / "probs.npy"
+    r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(np.load(out), vad.speech_probabilities(x))
+
+
 def test_lag_keeps_the_probability_ready_for_the_causal_mfcc():
     """Causal MFCC frames complete at their motion frame's end, before the 512-sample window
     that covers it: the detector then reads its windows `lag` samples earlier (< 32 ms), the
