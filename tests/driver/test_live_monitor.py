@@ -45,7 +45,7 @@ from tests.conftest import DATA
 from tests.fakes.pulse import MonitorRecorder, pulse_audio_module  # noqa: F401
 
 SPEECH = DATA / "2_scott_0_3_3_s10-20.wav"
-STREAM_S = 5.0
+STREAM_S = 4.0
 BLOCK_MS = 20.0  # the stream's (default) audio block
 REC_BLOCK_MS = 10.0  # the test's two recorders
 REC_LATENCY_S = 0.2  # a generous input buffer: a busy machine must not make a recorder drop audio
@@ -235,7 +235,7 @@ def test_live_mic_monitor_plays_the_voice_delayed_by_l_with_the_frames(devices, 
 
     # 1. The voice at the microphone comes out of the speaker L later.
     pieces = _voiced_pieces(mic, mic_t, offset + 0.3, offset + audio["audio_s"] - 0.1)
-    assert len(pieces) >= 10, len(pieces)  # ~4.5 s of speech in 200 ms pieces, pauses left out
+    assert len(pieces) >= 10, len(pieces)  # ~3.6 s of speech in 200 ms pieces, pauses left out
     found = [_find(x, spk, spk_t, t + L) for t, x in pieces]
     sound_err = np.array([f - (t + L) for (t, _), (f, _) in zip(pieces, found)])
     peaks = np.array([pk for _, pk in found])
@@ -373,7 +373,7 @@ def test_a_resampled_microphone_times_its_blocks_like_a_16k_one(devices, speech_
     try:
         time.sleep(0.3)
         runs = [
-            _Collect(MicAudioSource(REC_BLOCK_MS, devices.mic, latency=REC_LATENCY_S, rate_hz=r), 3.0)
+            _Collect(MicAudioSource(REC_BLOCK_MS, devices.mic, latency=REC_LATENCY_S, rate_hz=r), 2.5)
             for r in (SAMPLE_RATE_HZ, 48000)
         ]
         (a, a_t), (b, b_t) = (r.result(timeout_s=15) for r in runs)
