@@ -217,7 +217,9 @@ class BusController:
                         jerky = np.abs(v - self._last_v) > amax * self.period_s * (1 + 1e-6) + 1e-9
                         jerky[resynced] = False
                         self.acceleration_violations += int(jerky.sum())
-                    v[resynced] = 0.0  # the filter restarts them at rest
+                    # the filter restarted them at rest and has taken its first step since: their
+                    # velocity is that step's (booking 0 would count the next step as a jump)
+                    v[resynced] = self.supervisor.filter.v[resynced]
                     self._last_v = v
                 bus.write_positions(dict(zip(self.names, cmd.tolist())))
                 w = self._clock()

@@ -614,9 +614,9 @@ def test_a_daemon_that_restarts_is_reconnected_and_driven_on_from_its_present_po
     stats = json.loads(out.strip().splitlines()[-1])
     assert stats["recoveries"].get("reconnect") == 1 and stats["faults"].get("disconnect", 0) >= 1
     assert stats["limit_violations"] == 0 and stats["velocity_violations"] == 0
-    # at most one per axis, at the tick after the resync: the controller books the resynced
-    # axes' velocity as 0 while the filter's first step from rest has already accelerated
-    assert stats["acceleration_violations"] <= stats["resyncs"] == len(rm.AXES)
+    # none at the tick after the resync either (the controller books the resynced axes' first
+    # step from rest as their velocity, not 0)
+    assert stats["acceleration_violations"] == 0 and stats["resyncs"] == len(rm.AXES)
     assert stats["torque_off"] is True
     assert "reconnected; continuing from the present pose" in out, out[-3000:]
 
