@@ -106,9 +106,9 @@ def add_arguments(p) -> None:
     g.add_argument(
         "--no-guard",
         action="store_true",
-        help="real buses only: do not start the bus guard, the second process that sends torque-off "
-        "if this one is killed (SIGKILL, out of memory); without it a killed stream leaves Dynamixels "
-        "stiff at their last goal",
+        help="real buses and Reachy Mini: do not start the bus guard, the second process that turns "
+        "torque off if this one is killed (SIGKILL, out of memory); without it a killed stream leaves "
+        "Dynamixels stiff at their last goal and Reachy Mini's motors on",
     )
 
 
