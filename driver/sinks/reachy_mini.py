@@ -40,6 +40,7 @@ daemon's present pose; a move the daemon plays itself is followed, not fought (`
 from __future__ import annotations
 
 import importlib.util
+import math
 import threading
 import time
 
@@ -435,7 +436,8 @@ def _pct_ms(values: list[float]) -> dict:
 
 class ReachyMiniSink:
     """Reachy Mini as a stream sink (see the module docstring). Pass ``bus`` to inject one (then
-    no guard: it only reaches a real daemon); ``guard=False``: no bus guard (``--no-guard``)."""
+    no guard: it only reaches a real daemon); ``guard=False``: no bus guard (``--no-guard``);
+    ``reconnect_timeout_s``: how long a lost daemon link is retried (``--reachy-reconnect-s``)."""
 
     def __init__(
         self,
@@ -447,12 +449,16 @@ class ReachyMiniSink:
         name: str = "robot",
         clock=time.monotonic,
         guard: bool = True,
+        reconnect_timeout_s: float = RECONNECT_TIMEOUT_S,
     ) -> None:
         self.name = name
         self.robot = None  # no servo description (the viewer draws none)
         if bus is None and importlib.util.find_spec("reachy_mini") is None:
             raise InputError(f"--robot reachy-mini: {INSTALL_HINT}")  # before anything starts
-        self.bus = bus if bus is not None else ReachyMiniBus(host, port)
+        if not (math.isfinite(reconnect_timeout_s) and reconnect_timeout_s >= 0):
+            raise InputError(f"--reachy-reconnect-s must be a number >= 0, got {reconnect_timeout_s!r}")
+        injected = bus is not None
+        self.bus = bus if injected else ReachyMiniBus(host, port, reconnect_timeout_s=reconnect_timeout_s)
         self.mapper = ReachyMiniMapper()
         self.control_hz = control_hz
         self._clock = clock
@@ -463,7 +469,7 @@ class ReachyMiniSink:
         self.close_error: str | None = None
         self._opened = False
         self._closed = False
-        self._guard_target = guard_target(host, port) if guard and bus is None else None
+        self._guard_target = guard_target(host, port) if guard and not injected else None
         self.guard: Guard | None = None
 
     def open(self) -> None:

@@ -87,6 +87,13 @@ def add_arguments(p) -> None:
         help="with --robot reachy-mini: where its daemon listens (default localhost:8000)",
     )
     g.add_argument(
+        "--reachy-reconnect-s",
+        type=float,
+        metavar="S",
+        help="with --robot reachy-mini: retry a lost daemon link for S seconds (a daemon restart) "
+        "before the stream stops (default 15; 0 = stop at once)",
+    )
+    g.add_argument(
         "--bus",
         metavar="SPEC",
         help=f"{SPEC_HELP}: overrides the port in the YAML; 'mock' simulates the servos in-process",
@@ -124,9 +131,11 @@ def from_args(args) -> list:
             raise InputError("--bus/--bus-faults/--calibration do not apply to --robot reachy-mini")
         from speechact.driver.sinks.reachy_mini import ReachyMiniSink, parse_host
 
-        return [ReachyMiniSink(*parse_host(reachy_host), guard=not getattr(args, "no_guard", False))]
-    if reachy_host:
-        raise InputError("--reachy-host needs --robot reachy-mini")
+        reconnect_s = getattr(args, "reachy_reconnect_s", None)
+        extra = {} if reconnect_s is None else {"reconnect_timeout_s": reconnect_s}
+        return [ReachyMiniSink(*parse_host(reachy_host), guard=not getattr(args, "no_guard", False), **extra)]
+    if reachy_host or getattr(args, "reachy_reconnect_s", None) is not None:
+        raise InputError("--reachy-host/--reachy-reconnect-s need --robot reachy-mini")
     if not robot_path:
         if bus or faults or calibration:
             raise InputError("--bus/--bus-faults/--calibration need --robot ROBOT.yaml")

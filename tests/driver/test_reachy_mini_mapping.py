@@ -213,7 +213,7 @@ def test_parse_host():
 
 def test_reachy_options_are_checked():
     robot, args = _args(["--reachy-host", "localhost:8000"])
-    with pytest.raises(InputError, match="--reachy-host needs --robot reachy-mini"):
+    with pytest.raises(InputError, match="--reachy-host/--reachy-reconnect-s need --robot reachy-mini"):
         robot.from_args(args)
     robot, args = _args(["--robot", "reachy-mini", "--bus", "mock"])
     with pytest.raises(InputError, match="do not apply to --robot reachy-mini"):
