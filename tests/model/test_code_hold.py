@@ -26,7 +26,6 @@ from tests.conftest import DATA, LIBRIVOX
 from tests.fakes.tiny_model import tiny_model
 from tests.model.streaming import push_in_blocks
 
-
 UNSEEN = DATA / "2_scott_0_3_3_s10-20.wav"
 
 
