@@ -109,6 +109,8 @@ class FaultLog:
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def fault(self, err: BusError) -> None:
+        """Count a typed error under its ``kind`` and queue it as a fault event (at most once per
+        ``repeat_s`` for the same kind and joint). Any thread."""
         self._add(BusEvent(err.kind, err.joint, str(err), err))
 
     def note(self, kind: str, joint: str | None, message: str) -> None:
@@ -139,15 +141,18 @@ class FaultLog:
                 del self.events[: len(self.events) - self.max_events]
 
     def take(self) -> list[BusEvent]:
+        """The queued events, oldest first, and an empty queue (each event is returned once). Any thread."""
         with self._lock:
             out, self.events = self.events, []
             return out
 
     def snapshot(self) -> dict[str, int]:
+        """A copy of the fault counts, {kind: n}. Any thread."""
         with self._lock:
             return dict(self.counts)
 
     def recovery_snapshot(self) -> dict[str, int]:
+        """A copy of the recovery counts, {kind: n}. Any thread."""
         with self._lock:
             return dict(self.recoveries)
 
@@ -170,12 +175,17 @@ class ReconnectTimer:
         self.attempts = 0
 
     def lost(self) -> None:
+        """The link failed: start the outage clock (kept if an outage is already running) and wait
+        ``interval_s`` before the next attempt."""
         now = self._clock()
         if self.since is None:
             self.since = now
         self._next_s = now + self.interval_s
 
     def due(self, now_s: float, what: str) -> bool:
+        """True when a reconnect attempt is due at ``now_s`` (then counted in ``attempts`` and the next one
+        scheduled ``interval_s`` later). Raises ``BusDisconnected`` (``what`` and the outage's length)
+        once the link has been gone longer than ``timeout_s``."""
         if self.since is not None and now_s - self.since > self.timeout_s:
             raise BusDisconnected(f"{what} for {now_s - self.since:.1f} s; giving up")
         if now_s < self._next_s:
@@ -189,6 +199,7 @@ class ReconnectTimer:
         return 0.0 if self.since is None else now_s - self.since
 
     def back(self) -> None:
+        """The link works again: clear the outage and the attempt count."""
         self.since = None
         self.attempts = 0
 
@@ -249,14 +260,18 @@ class Bus(ABC):
 
     @property
     def connected(self) -> bool:
+        """False while the link (port or interface) is lost and being retried; the base bus is always
+        connected."""
         return True
 
     @property
     def fault_counts(self) -> dict[str, int]:
+        """{kind: n} of every fault so far (recoveries are not counted here); a copy."""
         return self.log.snapshot()
 
     @property
     def recovery_counts(self) -> dict[str, int]:
+        """{kind: n} of every recovery so far (a servo answering again, a port reconnected); a copy."""
         return self.log.recovery_snapshot()
 
     def link_state(self, now_s: float) -> str | None:
@@ -264,6 +279,7 @@ class Bus(ABC):
         return None if self.connected else "link lost"
 
     def take_events(self) -> list[BusEvent]:
+        """The faults, recoveries and info events since the last call, oldest first; each is returned once."""
         return self.log.take()
 
     def __enter__(self) -> Bus:

@@ -117,6 +117,7 @@ class CanMitBus(ServoBus):
 
     @property
     def link_name(self) -> str:
+        """``CAN <interface>:<channel>``, for messages."""
         return f"CAN {self.interface}:{self.channel}"
 
     # ----------------------------------------------------------------- the link
@@ -300,6 +301,9 @@ class CanMitBus(ServoBus):
 
     # ----------------------------------------------------------------- contract
     def write_positions(self, positions: dict[str, float]) -> None:
+        """One command round: a command to every ``ok`` motor in ``positions`` and their replies (which are
+        the next positions read). Nothing is sent while the link is down or before torque was first
+        enabled; an I/O error is a lost link (reported, retried in ``poll``), never raised."""
         with self._lock:
             if not self._connected or not self._entered:
                 return

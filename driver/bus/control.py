@@ -173,6 +173,7 @@ class BusController:
 
     @property
     def running(self) -> bool:
+        """True while the loop's thread is alive."""
         return self._thread is not None and self._thread.is_alive()
 
     # --------------------------------------------------------------- the loop
@@ -398,6 +399,7 @@ class BusController:
 
     # --------------------------------------------------------------- state
     def last_command(self) -> dict[str, float] | None:
+        """{joint: rad} of the last command written to the bus, or None before the first. Any thread."""
         with self._state_lock:
             if self._last_cmd is None:
                 return None
@@ -409,10 +411,14 @@ class BusController:
             return list(self._latency_s)
 
     def present(self) -> dict[str, float]:
+        """{joint: rad}: the latest position read back from each joint (from ``start`` on). Any thread."""
         with self._state_lock:
             return dict(self._present)
 
     def stats(self) -> dict:
+        """The loop's counters and timings for the run's stats: writes and bus rate, clamps, limit /
+        velocity / acceleration violations, faults and recoveries, health, latency, due-time error,
+        period jitter and tracking error percentiles (``_ms`` / ``_rad`` keys). Any thread."""
         span = (self._last_write_s or 0.0) - (self._first_write_s or 0.0)
         with self._state_lock:  # the loop appends from its thread
             lat = list(self._latency_s)

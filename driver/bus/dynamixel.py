@@ -238,6 +238,9 @@ class DynamixelBus(SerialServoBus):
 
     # ----------------------------------------------------------------- contract
     def write_positions(self, positions: dict[str, float]) -> None:
+        """One sync write of goal positions, each clipped to the servo's tick range; servos in ``error`` or
+        ``rebooting`` are skipped (their torque is off). Nothing is sent while the port is down; an I/O
+        error is a lost link (reported, retried in ``poll``), never raised."""
         with self._lock:
             if not self._connected:
                 return
@@ -258,6 +261,7 @@ class DynamixelBus(SerialServoBus):
 
     # ----------------------------------------------------------------- the Bus Watchdog
     def suspect(self, joints: list[str]) -> None:
+        """Read these joints' Bus Watchdog at the next ``poll`` (see ``poll``). Any thread."""
         with self._lock:
             self._suspects.update(joints)
 

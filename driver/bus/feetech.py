@@ -75,6 +75,7 @@ class FeetechPort(LatencyTimer, PortHandler):
     """
 
     def clearPort(self):  # noqa: N802 - SDK method name
+        """Drop stale input and flush the output (the SDK calls this before every send)."""
         self.ser.reset_input_buffer()
         self.ser.flush()
 
@@ -245,6 +246,10 @@ class FeetechBus(SerialServoBus):
         self._note_error(s, error)
 
     def write_positions(self, positions: dict[str, float]) -> None:
+        """One sync write of goal positions, each clipped to the servo's tick range and encoded with the
+        model's sign bit; only ``ok`` servos are written (a silent or faulted one restarts from its own
+        position once it is back, in ``poll``). Nothing is sent while the port is down; an I/O error is a
+        lost link (reported, retried in ``poll``), never raised."""
         with self._lock:
             if not self._connected:
                 return

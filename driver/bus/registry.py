@@ -77,9 +77,12 @@ class BusKind:
     answers_every_write: bool = False
 
     def driver_cls(self) -> type:
+        """The bus class named by ``driver``, imported on first use."""
         return _load(self.driver)
 
     def scan_fn(self) -> Callable:
+        """The scan function named by ``scan``, imported on first use; ``InputError`` if this kind cannot
+        be scanned."""
         if self.scan is None:
             raise InputError(f"--bus {self.name}:...: this bus kind cannot be scanned")
         return _load(self.scan)
@@ -216,6 +219,7 @@ BUS_KINDS: dict[str, BusKind] = {
 
 
 def known_kinds() -> str:
+    """The accepted ``--bus`` kinds, comma-separated, for help and error messages."""
     return ", ".join(["mock", *sorted(BUS_KINDS)])
 
 

@@ -150,6 +150,7 @@ class SerialServoBus(ServoBus):
 
     @property
     def link_name(self) -> str:
+        """The serial port's name, for messages."""
         return self.port_name
 
     # ----------------------------------------------------------------- protocol hooks
@@ -300,6 +301,8 @@ class SerialServoBus(ServoBus):
 
     # ----------------------------------------------------------------- contract
     def read_positions(self) -> dict[str, float]:
+        """{joint: rad} of the servos that answered this read (empty while the port is down); an I/O error
+        is a lost link (reported, retried in ``poll``), never raised."""
         with self._lock:
             if not self._connected:
                 return {}

@@ -31,10 +31,14 @@ class LatencyTimer:
         self.latency_timer_ms = float(latency_timer_ms)
 
     def setPacketTimeout(self, packet_length):  # noqa: N802 - SDK method name
+        """Start the status-packet timeout, in ms: the packet's bytes on the wire plus twice the adapter's
+        latency timer plus 2 ms (the SDK uses a fixed 16 ms latency)."""
         self.packet_start_time = self.getCurrentTime()
         self.packet_timeout = self.tx_time_per_byte * packet_length + self.latency_timer_ms * 2.0 + 2.0
 
     def readPort(self, length):  # noqa: N802 - SDK method name
+        """Up to ``length`` bytes that have arrived; when there are none, wait up to 0.2 ms for input so
+        the SDK's polling loop does not spin."""
         data = self.ser.read(length)
         if not data:
             select.select([self.ser.fileno()], [], [], 0.0002)

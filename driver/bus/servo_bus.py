@@ -70,10 +70,12 @@ class ServoRecord:
 
     @property
     def id(self) -> int:
+        """The servo's bus id (the joint's ``id``)."""
         return self.joint.id
 
     @property
     def name(self) -> str:
+        """The joint's name."""
         return self.joint.name
 
 
@@ -135,6 +137,7 @@ class ServoBus(Bus):
     # ----------------------------------------------------------------- protocol hooks
     @property
     def link_name(self) -> str:
+        """The link's name for messages (a port, a CAN channel); each protocol defines it."""
         raise NotImplementedError
 
     def _connect(self) -> None:
@@ -182,6 +185,7 @@ class ServoBus(Bus):
 
     @property
     def connected(self) -> bool:
+        """False while the link is lost and being retried."""
         return self._connected
 
     def _time_left_s(self) -> float:
@@ -343,6 +347,8 @@ class ServoBus(Bus):
 
     # ----------------------------------------------------------------- state
     def link_state(self, now_s: float) -> str | None:
+        """None while the link works or after ``close``; otherwise how long it has been gone and the
+        reconnect attempt, for the status line."""
         if self._connected or self._closed:
             return None
         r = self._reconnect
