@@ -82,6 +82,7 @@ class DynamixelModel:
 
     @property
     def rad_per_tick(self) -> float:
+        """One position tick in rad (2 pi / ``ticks_per_rev``)."""
         return TWO_PI / self.ticks_per_rev
 
 
@@ -117,18 +118,22 @@ class FeetechModel:
 
     @property
     def min_tick(self) -> int:
+        """The lowest position tick (0)."""
         return 0
 
     @property
     def max_tick(self) -> int:
+        """The highest position tick (``resolution - 1``)."""
         return self.resolution - 1
 
     @property
     def centre_tick(self) -> int:
+        """The tick of angle 0 (``resolution // 2``)."""
         return self.resolution // 2
 
     @property
     def rad_per_tick(self) -> float:
+        """One position tick in rad (``range_deg`` over ``resolution`` ticks)."""
         return math.radians(self.range_deg) / self.resolution
 
     @property

@@ -171,6 +171,9 @@ def segment_distances(p1, q1, p2, q2) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Capsule:
+    """One collision capsule: the segment ``a``-``b`` (m, in ``frame``) swept by a sphere of ``radius``
+    (m), belonging to robot link ``link``."""
+
     link: str
     frame: str  # torso, head, {l,r}_upper_arm, {l,r}_forearm, {l,r}_hand
     a: tuple[float, float, float]  # end points in the frame (m)
@@ -760,6 +763,8 @@ class UrdfCollisionModel:
 
     @classmethod
     def from_robot(cls, robot, raw: dict | None = None):
+        """Same as ``CollisionModel.from_robot`` (which picks this class when the robot has a URDF and
+        checks the neutral pose's clearance)."""
         return CollisionModel.from_robot(robot, raw)
 
     def links_moved_by(self, joints: set[int]) -> set[str]:

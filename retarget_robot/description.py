@@ -166,6 +166,7 @@ class RotationSource:
 
     @property
     def component(self) -> int:
+        """The index of ``axis`` in the Euler ``order``: which decomposed angle drives the joint."""
         return self.order.index(self.axis)
 
 
@@ -299,6 +300,7 @@ class BusConfig:
 
     @property
     def period_s(self) -> float:
+        """One control period, in seconds (1 / ``control_hz``)."""
         return 1.0 / self.control_hz
 
 
@@ -413,6 +415,8 @@ class JointConfig:
 
     @property
     def reachable_rad(self) -> tuple[float, float]:
+        """(low, high) rad the servo itself can be commanded to: its tick range for a Dynamixel or Feetech
+        model, +-``p_max_rad`` (the command range) otherwise. Not the joint limits."""
         m = self.model
         if isinstance(m, (DynamixelModel, FeetechModel)):
             return m.ticks_to_rad(m.min_tick), m.ticks_to_rad(m.max_tick)
@@ -502,18 +506,22 @@ class Robot:
 
     @property
     def joint_names(self) -> tuple[str, ...]:
+        """The joints' names, in the robot's joint order."""
         return tuple(j.name for j in self.joints)
 
     def bus(self, name: str) -> BusConfig:
+        """The bus named ``name``; ``KeyError`` if there is none."""
         for b in self.buses:
             if b.name == name:
                 return b
         raise KeyError(name)
 
     def joints_on(self, bus_name: str) -> tuple[JointConfig, ...]:
+        """The joints on bus ``bus_name``, in the robot's joint order (empty for an unknown name)."""
         return tuple(j for j in self.joints if j.bus == bus_name)
 
     def joint(self, name: str) -> JointConfig:
+        """The joint named ``name``; ``KeyError`` if there is none."""
         for j in self.joints:
             if j.name == name:
                 return j
@@ -521,6 +529,7 @@ class Robot:
 
     @property
     def neutral_rad(self) -> dict[str, float]:
+        """{joint: neutral rad} for every joint."""
         return {j.name: j.neutral_rad for j in self.joints}
 
     @property

@@ -345,6 +345,7 @@ class Retargeter:
         return q
 
     def as_dict(self, q: np.ndarray) -> dict[str, float]:
+        """``q`` (rad, in ``joint_names`` order) as {joint: rad} of Python floats."""
         return {n: float(v) for n, v in zip(self.joint_names, q)}
 
 

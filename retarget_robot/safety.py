@@ -63,6 +63,8 @@ class JointLimits:
 
     @classmethod
     def from_joints(cls, joints: tuple[JointConfig, ...] | list[JointConfig]) -> JointLimits:
+        """The limits of ``joints`` (names, min / max rad, velocity rad/s, acceleration rad/s^2, neutral
+        rad), in the given order, as float64 arrays."""
         a = lambda key: np.array([getattr(j, key) for j in joints], dtype=np.float64)  # noqa: E731
         return cls(
             tuple(j.name for j in joints),
@@ -272,6 +274,8 @@ class Timeline:
         self._curve: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def clear(self) -> None:
+        """Forget every frame and the play-out offset (a new stream starts over); the late-frame and
+        starved-tick counters are kept."""
         self.frames.clear()
         self._curve = None
         self._late.clear()
@@ -280,6 +284,10 @@ class Timeline:
         self._last_sample_s = None
 
     def push(self, t_s: float, q: np.ndarray, arrival_s: float, due_s: float | None = None) -> None:
+        """Add the frame of stream time ``t_s`` (``q``: targets, rad) that arrived at host time
+        ``arrival_s``. With ``due_s`` the offset becomes ``due_s - t_s`` (and a frame arriving after its
+        due time is counted late); without, the offset rises at once to the largest recent lateness plus
+        one period. A stream time that goes back clears the timeline first."""
         if self.frames and t_s <= self.frames[-1][0]:
             self.clear()  # the stream clock went back (a new stream): start over
         if self.frames:
@@ -510,11 +518,14 @@ class Supervisor:
             self._begin_ramp(now_s)
 
     def begin_shutdown(self, now_s: float) -> None:
+        """Start easing every joint to neutral (phase ``shutdown``; ``done`` follows once they are there,
+        or after ``shutdown_timeout_s``). A no-op once shutting down or done."""
         if self.phase not in (SHUTDOWN, DONE):
             self._set_phase(SHUTDOWN, now_s)
 
     @property
     def done(self) -> bool:
+        """True once the shutdown ease has finished (phase ``done``)."""
         return self.phase == DONE
 
     def _set_phase(self, phase: str, now_s: float) -> None:

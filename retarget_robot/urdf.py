@@ -54,6 +54,7 @@ class UrdfJoint:
 
     @property
     def rotary(self) -> bool:
+        """True for a revolute or continuous joint."""
         return self.type in ROTARY_TYPES
 
 
@@ -176,6 +177,7 @@ class UrdfModel:
         return out
 
     def link_index(self, link: str) -> int:
+        """The link's index in ``links``; ``KeyError`` for an unknown link."""
         return self._link_index[link]
 
     def joint_values(self, q: np.ndarray, names) -> np.ndarray:
