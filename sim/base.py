@@ -57,10 +57,14 @@ class SimBank:
         """After the start time is set, before the thread runs."""
 
     def packets_heard(self) -> int:
+        """How many packets or commands the units have taken, for ``mock-bus``'s status line; each mock
+        defines it."""
         raise NotImplementedError
 
     # ----- lifecycle
     def start(self):
+        """Open the link, note the start time (``elapsed_s`` and the fault schedule count from here) and
+        serve it from a (non-daemon) thread; returns ``self``. Errors opening the link propagate."""
         self._open_link()
         self._t0 = self._clock()
         self._started()
@@ -69,6 +73,8 @@ class SimBank:
         return self
 
     def close(self) -> None:
+        """Stop the thread (joined for at most ``JOIN_TIMEOUT_S``) and close the link. Safe to call more
+        than once."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=JOIN_TIMEOUT_S)
@@ -108,4 +114,5 @@ class SimBank:
         self.counts[key] = self.counts.get(key, 0) + 1
 
     def elapsed_s(self) -> float:
+        """Seconds since ``start`` (since construction before it)."""
         return self._clock() - self._t0

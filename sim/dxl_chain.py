@@ -106,6 +106,9 @@ class SimServo:
         self.factory_reset(keep_position=False)
 
     def factory_reset(self, *, keep_position: bool = True) -> None:
+        """Every register back to its default, with this servo's model number, id and baud rate index 3;
+        present and goal position set to where the servo is. ``keep_position`` (a reboot) keeps the
+        EEPROM area (addresses 0-63) as it was."""
         eeprom = bytes(self.regs[:64]) if keep_position else None
         for r in REGISTERS:
             self._set(r, r.default)
@@ -118,6 +121,7 @@ class SimServo:
         self._set(_REG["goal_position"], int(round(self.position_ticks)))
 
     def get(self, name: str) -> int:
+        """Register ``name``'s value, decoded with its size and sign; ``KeyError`` for an unknown name."""
         r = _REG[name]
         return int.from_bytes(self.regs[r.address : r.address + r.size], "little", signed=r.signed)
 
@@ -128,20 +132,27 @@ class SimServo:
         self.regs[r.address : r.address + r.size] = (v & ((1 << (8 * r.size)) - 1)).to_bytes(r.size, "little")
 
     def set(self, name: str, value: int) -> None:
+        """Write ``value`` to register ``name``, wrapped to its size (the host's write checks do not
+        apply); ``KeyError`` for an unknown name."""
         self._set(_REG[name], value)
 
     @property
     def torque_on(self) -> bool:
+        """True while Torque Enable is 1."""
         return self.get("torque_enable") == 1
 
     @property
     def hardware_error(self) -> int:
+        """The Hardware Error Status register (0: no error)."""
         return self.get("hardware_error_status")
 
     def status_error(self, code: int = 0) -> int:
+        """A status packet's error byte: ``code`` with the Alert bit set while a hardware error is latched."""
         return code | (STATUS_ALERT if self.hardware_error else 0)
 
     def read(self, address: int, length: int) -> tuple[int, bytes]:
+        """(error code, bytes) of ``length`` bytes from ``address``: ``ERR_ACCESS`` and no data when the
+        range falls outside the control table."""
         if length <= 0 or address < 0 or address + length > TABLE_SIZE:
             return ERR_ACCESS, b""
         return 0, bytes(self.regs[address : address + length])
@@ -196,6 +207,8 @@ class SimServo:
         return 0
 
     def reboot(self) -> None:
+        """What a Reboot instruction does: counted in ``rebooted``, registers reset (EEPROM kept, torque
+        off, hardware error cleared), the servo at rest where it is."""
         self.rebooted += 1
         self.factory_reset(keep_position=True)
         self.velocity_ticks_s = 0.0

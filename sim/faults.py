@@ -30,6 +30,10 @@ FAULT_KINDS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject"
 
 @dataclass
 class TimedFault:
+    """One fault of a schedule: ``kind`` on servo/motor ``target`` (None: all) with ``value`` from
+    ``start_s`` until ``end_s`` (seconds since the mock started); ``active`` is whether it is applied
+    now."""
+
     kind: str
     target: int | None
     value: float
@@ -38,6 +42,7 @@ class TimedFault:
     active: bool = False
 
     def wanted(self, t_s: float) -> bool:
+        """True when the fault should be on at ``t_s`` (start inclusive, end exclusive)."""
         return self.start_s <= t_s < self.end_s
 
 
@@ -49,6 +54,8 @@ class FaultSchedule:
 
     @classmethod
     def parse(cls, spec: str | None) -> FaultSchedule:
+        """The schedule of a ``--faults`` SPEC (module docstring); empty for None or ''. ``InputError``
+        naming the item and the SPEC when an item is malformed."""
         if not spec:
             return cls()
         out = []
@@ -59,6 +66,8 @@ class FaultSchedule:
         return cls(out)
 
     def changes(self, t_s: float):
+        """Yield (kind, target, value, active) for each fault that turns on or off at ``t_s`` since the
+        last call, and record its new state."""
         for f in self.faults:
             want = f.wanted(t_s)
             if want != f.active:

@@ -90,20 +90,26 @@ class SimFeetechServo:
         self.set("goal_position", int(round(self.raw_ticks)))
 
     def get(self, name: str) -> int:
+        """Register ``name``'s value, decoded with the series' byte order and sign bit; ``KeyError`` for a
+        register the series does not have."""
         r = self._reg[name]
         raw = int.from_bytes(self.regs[r.address : r.address + r.size], self._order)
         return decode_sign_magnitude(raw, self.series.sign_bits.get(name))
 
     def set(self, name: str, value: int) -> None:
+        """Write ``value`` to register ``name``, encoded with the series' sign bit and byte order and
+        wrapped to its size; ``KeyError`` for a register the series does not have."""
         r = self._reg[name]
         raw = encode_sign_magnitude(int(value), self.series.sign_bits.get(name)) & ((1 << (8 * r.size)) - 1)
         self.regs[r.address : r.address + r.size] = raw.to_bytes(r.size, self._order)
 
     def has(self, name: str) -> bool:
+        """True when the series has register ``name``."""
         return name in self._reg
 
     @property
     def offset_ticks(self) -> int:
+        """The Homing Offset register in ticks (0 for a series without one)."""
         return self.get("homing_offset") if self.has("homing_offset") else 0
 
     @property
@@ -113,13 +119,16 @@ class SimFeetechServo:
 
     @property
     def torque_on(self) -> bool:
+        """True while Torque Enable is 1."""
         return self.get("torque_enable") == 1
 
     @property
     def status(self) -> int:
+        """The status register (hardware error bits; 0: no error)."""
         return self.get("status")
 
     def read(self, address: int, length: int) -> bytes | None:
+        """``length`` bytes of the control table from ``address``, or None when the range falls outside it."""
         if length <= 0 or address < 0 or address + length > len(self.regs):
             return None
         return bytes(self.regs[address : address + length])

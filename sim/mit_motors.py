@@ -89,6 +89,9 @@ class SimMitMotor:
     goal_log: list[tuple[float, float, float]] | None = None  # (t, p_des, kp) per command
 
     def step(self, dt: float) -> None:
+        """Advance the motor by ``dt`` seconds: the MIT law's torque (clipped to the model's ``t_max_nm``)
+        while enabled, none while passive (friction brings it to rest), integrated in sub-steps of at
+        most 0.5 ms. A ``dt`` <= 0 does nothing."""
         if dt <= 0:
             return
         if self.enabled:
@@ -111,6 +114,8 @@ class SimMitMotor:
             self.p_rad += self.v_rad_s * h
 
     def reply(self) -> bytes:
+        """The motor's feedback frame (position, velocity, torque, state, MOSFET temperature: 90 C while
+        ``overheat`` is on, else 35 C), packed for its model."""
         t_mos = 90.0 if "overheat" in self.faults else 35.0
         return pack_mit_reply(
             self.model, self.motor_id, self.p_rad, self.v_rad_s, self.t_nm, state=self.state, t_mos_c=t_mos
@@ -222,6 +227,7 @@ class MitMotorBank(SimBank):
         self.vanished = False
 
     def units(self) -> dict:
+        """{motor id: SimMitMotor}."""
         return self.motors
 
     def _open_link(self) -> None:
@@ -245,10 +251,12 @@ class MitMotorBank(SimBank):
         self.vanished = active
 
     def vanish(self) -> None:
+        """The bus goes silent: no motor answers until ``restore``. Any thread."""
         with self._lock:
             self.vanished = True
 
     def restore(self) -> None:
+        """The motors answer again after ``vanish``. Any thread."""
         with self._lock:
             self.vanished = False
 
@@ -346,10 +354,12 @@ class MitMotorBank(SimBank):
         return delay, can.Message(arbitration_id=m.reply_id, data=data, is_extended_id=False)
 
     def positions_rad(self) -> dict[int, float]:
+        """{motor id: position rad}. Any thread."""
         with self._lock:
             return {mid: m.p_rad for mid, m in self.motors.items()}
 
     def goals_rad(self) -> dict[int, float]:
+        """{motor id: the last commanded position rad}. Any thread."""
         with self._lock:
             return {mid: m.p_des for mid, m in self.motors.items()}
 

@@ -56,6 +56,7 @@ class PtyChain(SimBank):
 
     # ----- lifecycle (``SimBank``)
     def units(self) -> dict:
+        """{servo id: servo}."""
         return self.servos
 
     def _open_link(self) -> None:
@@ -128,6 +129,7 @@ class PtyChain(SimBank):
 
     @property
     def vanished(self) -> bool:
+        """True while the port is gone (its pty closed and its path removed)."""
         return self._vanished
 
     def _schedule_vanish(self, active: bool) -> None:
@@ -203,6 +205,7 @@ class PtyChain(SimBank):
 
     # ----- inspection (tests, preview, mock-bus status)
     def torque(self) -> dict[int, bool]:
+        """{servo id: torque on}. Any thread."""
         with self._lock:
             return {sid: s.torque_on for sid, s in self.servos.items()}
 
@@ -212,10 +215,12 @@ class PtyChain(SimBank):
             return {sid: s.model.ticks_to_rad(round(s.position_ticks)) for sid, s in self.servos.items()}
 
     def goals_rad(self) -> dict[int, float]:
+        """{servo id: goal position rad}, from each servo's Goal Position register. Any thread."""
         with self._lock:
             return {sid: s.model.ticks_to_rad(s.get("goal_position")) for sid, s in self.servos.items()}
 
     def register(self, servo_id: int, name: str) -> int:
+        """Register ``name`` of servo ``servo_id``; ``KeyError`` for an unknown id or name. Any thread."""
         with self._lock:
             return self.servos[servo_id].get(name)
 
