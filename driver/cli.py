@@ -27,6 +27,7 @@ Run `speechact COMMAND --help` for each command's options.
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``speechact`` argument parser with every command's subparser (``COMMANDS``)."""
     p = argparse.ArgumentParser(
         prog="speechact",
         description="Live speech to whole-body SMPL-X motion (SpeechAct), for robots and avatars.",
@@ -41,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``speechact`` command in ``argv`` (default ``sys.argv[1:]``) and return its exit status: the
+    command's own, 2 for no command or an ``InputError`` (printed as one line), 3 for a command not
+    built yet, 128 + the signal for Ctrl-C or SIGTERM (SIGTERM is caught only when called from the main
+    thread)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

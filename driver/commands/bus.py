@@ -42,6 +42,7 @@ examples:
 
 
 def register(sub) -> None:
+    """Add ``speechact bus`` and its ``scan`` action to the CLI's subparsers."""
     p = sub.add_parser(
         "bus",
         help="talk to a real bus: scan for servos",
@@ -102,6 +103,9 @@ def parse_ids(text: str | None) -> range:
 
 
 def run_scan(args) -> int:
+    """``speechact bus scan``: list what answers on the bus as a table or ``--json``; returns 0 if anything
+    was found, 1 if not. ``InputError`` for a bad ``--bus``, an option the kind does not take, or a port
+    or interface that cannot be opened."""
     from speechact.driver.bus.base import BusDisconnected
     from speechact.driver.bus.registry import BUS_KINDS, ScanOptions, bus_kind
     from speechact.driver.bus.spec import parse_bus_spec

@@ -77,6 +77,7 @@ def check_can_group(group: str) -> str | None:
 
 
 def register(sub) -> None:
+    """Add ``speechact mock-bus`` and its options to the CLI's subparsers."""
     p = sub.add_parser(
         "mock-bus",
         help="serve simulated servos for a robot description (or preview a recording)",
@@ -107,6 +108,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    """``speechact mock-bus``: serve simulated servos for every bus of ``--robot`` until Ctrl-C or
+    ``--duration-s`` (or, with ``--preview`` and ``--motion``, preview a recording); the exit status.
+    ``InputError`` for a bad robot file, fault SPEC, duration, or a lone ``--preview`` / ``--motion``."""
     from speechact.retarget_robot.description import load_robot
     from speechact.sim.faults import FaultSchedule
 

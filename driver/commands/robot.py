@@ -41,6 +41,7 @@ ROBOT_RGBA = (0.42, 0.55, 0.72, 1.0)  # shapes without a URDF colour
 
 
 def register(sub) -> None:
+    """Add ``speechact robot`` and its ``check`` action to the CLI's subparsers."""
     p = sub.add_parser(
         "robot",
         help="check a robot description (limits, sources, a test pose, a preview image)",
@@ -393,6 +394,9 @@ def render_preview(robot, test_command: dict, out: str | Path, *, title: str = "
 
 
 def run_check(args) -> int:
+    """``speechact robot check``: per joint the source, limits, neutral and a test pose retargeted from
+    ``--motion`` (a table, or ``--json``), and with ``--preview`` a PNG; returns 0. ``InputError`` for a
+    bad robot file, motion or ``--frame``."""
     from speechact.retarget_robot.description import load_robot
 
     robot = load_robot(args.robot)

@@ -160,9 +160,12 @@ class ReachyMiniBus(Bus):
 
     @property
     def where(self) -> str:
+        """``reachy-mini daemon at HOST:PORT``, for messages."""
         return f"reachy-mini daemon at {self.host}:{self.port}"
 
     def open(self) -> None:
+        """Connect to the daemon (motors stay as they are) and start the thread that watches for its own
+        moves. Raises ``BusDisconnected`` naming the daemon when it cannot be reached."""
         try:
             self.mini = self._factory(self.host, self.port, self.connect_timeout_s)
         except (ConnectionError, TimeoutError, OSError) as e:
@@ -200,6 +203,8 @@ class ReachyMiniBus(Bus):
             attempt.abandon()
 
     def read_positions(self) -> dict[str, float]:
+        """{axis: value} of the daemon's present pose (cm and rad); empty while the link is lost or before
+        its first state message."""
         if self.mini is None or self._lost:
             return {}
         return _present(self.mini)
@@ -274,6 +279,11 @@ class ReachyMiniBus(Bus):
         return list(AXES)
 
     def set_torque(self, enabled: bool) -> None:
+        """On: the daemon's motors on (the SDK pins every target to the present pose first);
+        ``BusDisconnected`` if not connected. Off: the motors off, then wait up to
+        ``torque_confirm_timeout_s`` for a daemon status that says so; every axis stays in
+        ``torque_off_unconfirmed`` unless it does. A lost link is not an error for off (nothing reaches
+        the daemon; ``torque_off_sent`` says whether the request went out)."""
         if enabled:
             if self.mini is None:
                 raise BusDisconnected(f"{self.where}: not connected")
@@ -309,14 +319,18 @@ class ReachyMiniBus(Bus):
                 return True
 
     def health(self) -> dict[str, str]:
+        """Every axis ``ok`` while connected, ``silent`` otherwise (the daemon reports no per-motor faults
+        here)."""
         state = "ok" if self.connected else "silent"
         return {a: state for a in AXES}
 
     @property
     def connected(self) -> bool:
+        """True while there is a client and the daemon link is not lost."""
         return self.mini is not None and not self._lost
 
     def link_state(self, now_s: float) -> str | None:
+        """``daemon link lost`` while it is, else None."""
         return "daemon link lost" if self._lost else None
 
 
@@ -536,6 +550,8 @@ class ReachyMiniSink:
             raise BusError(self.close_error)
 
     def take_messages(self) -> list[str]:
+        """The controller's operator messages since the last call (bus faults, recoveries, reconnect
+        attempts); empty before the start."""
         return self.controller.take_messages() if self.controller else []
 
     def last_command_rad(self) -> dict[str, float] | None:
@@ -543,9 +559,12 @@ class ReachyMiniSink:
         return self.controller.last_command() if self.controller else None
 
     def present_rad(self) -> dict[str, float]:
+        """The latest present pose read back, {axis: value} (cm and rad); empty before the start."""
         return self.controller.present() if self.controller else {}
 
     def stats(self) -> dict:
+        """The run's robot stats in the same keys as ``RobotSink.stats`` (top-level totals, the status
+        line, counters, the controller's stats); a ``not started`` status before the start. Any thread."""
         s = self.controller.stats() if self.controller else None
         if s is None:
             return {"robot": "reachy-mini", "status": "robot reachy-mini: not started", "top_level": {}}

@@ -70,6 +70,8 @@ from speechact.retarget_robot.retarget import Retargeter
 
 
 def add_arguments(p) -> None:
+    """Add the ``robot`` argument group (``--robot``, the Reachy Mini options, ``--bus`` and the other
+    robot-sink flags) to parser ``p``."""
     g = p.add_argument_group(
         "robot",
         "Drive a robot described by a YAML file (config/robots/*.yaml): every command passes the "
@@ -480,6 +482,10 @@ class RobotSink:
         return out
 
     def stats(self) -> dict:
+        """The run's robot stats: totals over every bus (writes, the slowest bus's rate, clamps, limit /
+        velocity / acceleration violations, faults, recoveries, torque-off, latency ms) at the top
+        level, the status line, the run's counters, retarget ms and each bus controller's own stats
+        (``buses``). Any thread."""
         per = {name: c.stats() for name, c in self.controllers.items()}
         with self._lock:
             retarget_s = list(self._retarget_s)
