@@ -88,8 +88,12 @@ class AudioSource(Protocol):
         """Yield (samples (n,) float32 at 16 kHz mono, arrival time from time.monotonic())."""
         ...
 
-    def close(self) -> None: ...
-    def stats(self) -> dict: ...
+    def close(self) -> None:
+        """Stop reading and release what the source holds (a file, a device); idempotent."""
+
+    def stats(self) -> dict:
+        """The source's counters for the run's stats (``blocks``, ``samples``, ``audio_s``, ``status``
+        and the source's own)."""
 
 
 def block_samples(block_ms: float) -> int:
@@ -296,6 +300,8 @@ class FileAudioSource:
         self._file.close()
 
     def stats(self) -> dict:
+        """The source's stats: the file, its rate and channels, whether it is resampled and paced in real
+        time, clipping, and the block / sample counts with a status line."""
         return {
             "kind": "file",
             "path": str(self.path),
@@ -427,6 +433,8 @@ class StdinAudioSource:
         self._closed = True
 
     def stats(self) -> dict:
+        """The source's stats: the stream's name and sample format, clipping, and the block / sample counts
+        with a status line."""
         return {
             "kind": "stdin",
             "name": self.name,
@@ -506,6 +514,8 @@ def resolve_device(sd, spec: int | str | None, kind: str, label: str) -> tuple[i
 
 
 def host_api_name(sd, info: dict) -> str:
+    """The name of the PortAudio host API of device ``info`` (a ``sounddevice`` device dict), or ``?`` when
+    it cannot be asked."""
     try:
         return str(sd.query_hostapis(info["hostapi"])["name"])
     except Exception:
@@ -703,6 +713,10 @@ class MicAudioSource:
                 stream.close()
 
     def stats(self) -> dict:
+        """The source's stats: the device, its host API and rate, the latency setting and the stream's
+        reported latency (ms), the measured input latency percentiles (ms), whether ADC timestamps were
+        used, the first block's delay, dropped blocks, status flags, clipping, and the counts with a
+        status line."""
         lat = self._input_latency.percentiles_ms()
         return {
             "kind": "mic",

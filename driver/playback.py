@@ -333,6 +333,9 @@ class Playback:
         return 0.0 if v is None else v / 1e3
 
     def stats(self) -> dict:
+        """The playback's stats: the device, its host API and rate, the delay and latencies (ms), whether
+        DAC timestamps were used, the delay and placement error percentiles (ms), seconds pushed, played
+        and filled with silence, underruns, late blocks, resyncs and a status line."""
         rate = self.rate_hz or SAMPLE_RATE_HZ
         err = self._error.percentiles_ms()
         abs_err = {k: None for k in ("p50", "p99", "max")}

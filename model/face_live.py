@@ -432,6 +432,9 @@ class FaceLive:
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
+        """Start a new stream: the audio analysis, the mouth's level reference and noise floor, blinks,
+        gaze and drift reset; ``seed`` (when given) replaces the stream's seed, which fixes its blinks,
+        saccades and drift."""
         if seed is not None:
             self.seed = int(seed)
         self._audio.reset()

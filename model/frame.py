@@ -77,4 +77,5 @@ class MotionFrame:
 
     @property
     def jaw(self) -> np.ndarray:
+        """The jaw joint's (3,) axis-angle, a view into ``poses``."""
         return self.poses[layout.JAW]

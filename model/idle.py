@@ -133,6 +133,7 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
+    """The conjugate of (..., 4) quaternions in (x, y, z, w) order (the inverse of a unit quaternion)."""
     return q * np.array([-1.0, -1.0, -1.0, 1.0])
 
 
@@ -169,6 +170,7 @@ class IdleLibrary:
 
     @property
     def lengths(self) -> tuple[int, ...]:
+        """Each segment's length in frames."""
         return tuple(q.shape[0] for q in self.quats)
 
     @classmethod
@@ -357,11 +359,15 @@ class ActivityEnvelope:
         self.reset()
 
     def reset(self) -> None:
+        """Back to silence: not speaking, activity 0, no hold."""
         self.speaking = False
         self.level = 0.0  # before the smoothstep
         self.hold = 0
 
     def step(self, prob: float) -> float:
+        """One frame: the speaking decision from ``prob`` (on at ``SPEECH_ON``, off below ``SPEECH_OFF``),
+        the level rising over ``ATTACK_S`` while speaking, held ``HOLD_S`` after, then falling over
+        ``RELEASE_S``; returns the smoothstepped activity in [0, 1]."""
         if prob >= SPEECH_ON:
             self.speaking = True
         elif prob < SPEECH_OFF:
@@ -386,11 +392,15 @@ class LoudnessGain:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the speaker's running level (the gain is 1 until speech is heard again)."""
         self.running_db: float | None = None  # the speaker's level (mean over speech frames)
         self.count = 0
         self.smooth_db: float | None = None
 
     def step(self, level_db: float, speaking: bool) -> float:
+        """One frame of loudness ``level_db`` (dBFS) and the speaking decision -> the gesture gain, in
+        [``GAIN_MIN``, ``GAIN_MAX``]: louder than the speaker's running level gives more, quieter less;
+        1 before the first speech frame."""
         if speaking:
             if self.running_db is None:
                 self.running_db = self.smooth_db = float(level_db)
@@ -443,10 +453,13 @@ class FrameLevelStream:
         self._next = 0  # next frame to emit
 
     def reset(self) -> None:
+        """Start a new stream at frame 0 with no buffered samples."""
         self._buf = np.zeros(0, np.float32)
         self._next = 0
 
     def feed(self, samples: np.ndarray) -> np.ndarray:
+        """The next samples (float32 at 16 kHz, in order, any length) -> (k,) dBFS levels of the k frames
+        they complete (possibly none)."""
         buf = np.concatenate([self._buf, np.asarray(samples, np.float32)])
         levels = frame_levels_db(buf, self._next)
         used = frame_start_sample(self._next + levels.shape[0]) - frame_start_sample(self._next)
@@ -493,6 +506,8 @@ class MotionShaper:
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
+        """Start a new stream at frame 0: a new idle generator (with ``seed`` when given, else the current
+        one) and the envelope and gain reset."""
         if seed is not None:
             self.seed = int(seed)
         self.idle = IdleGenerator(self.library, self.seed)
@@ -512,6 +527,10 @@ class MotionShaper:
     def process(
         self, poses: np.ndarray, trans: np.ndarray, speech_prob: np.ndarray, level_db: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The next k frames, in order: ``poses`` (k, 165) axis-angle, ``trans`` (k, 3) m, ``speech_prob``
+        (k,) and ``level_db`` (k,) dBFS -> (poses (k, 165) float32, trans (k, 3) float32, weight (k,)):
+        the blended joints (``BLEND_JOINTS``) go from the idle motion toward (or beyond) the model's by
+        the weight, and the idle's root height is added to trans y scaled by max(0, 1 - weight)."""
         k = poses.shape[0]
         w = self.weights(np.asarray(speech_prob, np.float64), np.asarray(level_db, np.float64))
         idle_q, idle_h = self.idle.pose(self.frame, k)  # (k, 55, 4), (k,)

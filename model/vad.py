@@ -328,10 +328,13 @@ class SileroOnnxBackend:
         self.reset()
 
     def reset(self) -> None:
+        """Start a new stream: zero recurrent state and context."""
         self._state = np.zeros(SILERO_STATE_SHAPE, np.float32)
         self._input[:] = 0.0
 
     def process(self, window: np.ndarray) -> float:
+        """One 512-sample window (float32 at 16 kHz, the next in the stream) -> the speech probability in
+        [0, 1]; the state and context carry over to the next window."""
         if self._many_sess is not None:
             return float(self.process_many(np.asarray(window, np.float32).reshape(1, -1))[0])
         c = SILERO_CONTEXT_SAMPLES

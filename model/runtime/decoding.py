@@ -60,6 +60,7 @@ class CodeHold:
 
     @property
     def active(self) -> bool:
+        """True when the hold does anything (``bias`` > 0 and ``repeats`` > 0)."""
         return self.bias > 0 and self.repeats > 0
 
     def apply(self, logits: np.ndarray, prev: int, run: int) -> np.ndarray:
