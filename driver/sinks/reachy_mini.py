@@ -312,7 +312,7 @@ class ReachyMiniBus(Bus):
                 return False
             try:
                 status = self.mini.client.get_status(wait=True, timeout=left)
-            except (TimeoutError, ConnectionError):
+            except Exception:  # any SDK failure here: unconfirmed (reported), never raised from torque-off
                 return False
             mode = getattr(getattr(status, "backend_status", None), "motor_control_mode", None)
             if getattr(mode, "value", mode) == "disabled":
