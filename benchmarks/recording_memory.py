@@ -40,7 +40,7 @@ import sys
 import numpy as np
 from speechact.driver.sinks.bvh import BvhRecorder
 from speechact.driver.sinks.recorder import NpzRecorder
-from speechact.model.frame import MotionFrame
+from speechact.frame import MotionFrame
 
 kind, out, frames = sys.argv[1], sys.argv[2], int(sys.argv[3])
 rng = np.random.default_rng(0)

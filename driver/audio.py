@@ -37,7 +37,7 @@ from typing import BinaryIO, Protocol
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 
 # Input rates accepted for resampling. soxr itself takes almost any ratio, but below 4 kHz there

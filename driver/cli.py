@@ -9,7 +9,7 @@ import sys
 from speechact import __version__
 from speechact.driver.commands import COMMANDS
 from speechact.driver.stream import Terminated, sigterm_raises
-from speechact.model.errors import InputError, NotBuiltError
+from speechact.errors import InputError, NotBuiltError
 
 EPILOG = """\
 examples:

@@ -36,8 +36,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from speechact.driver.commands.options import hold_from_args
+from speechact.frame import MotionFrame
 from speechact.model.features import SAMPLE_RATE_HZ
-from speechact.model.frame import MotionFrame
 from speechact.model.runtime import MotionEngine, TimeSeries, open_runner
 from speechact.model.vad import SPEECH_THRESHOLD
 

@@ -54,7 +54,7 @@ from speechact.driver.audio import (
     parse_device,
     resolve_device,
 )
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 
 # A pushed block more than this off the contiguous timeline restarts it (a pause or drift), and

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
 from speechact.model.data.motion import FACE_TRACKS, load_motion_npz
-from speechact.model.frame import MotionFrame
 
 
 class MotionFileSource:

@@ -26,8 +26,8 @@ from typing import Protocol
 
 import numpy as np
 
+from speechact.frame import MotionFrame
 from speechact.model.fileio import atomic_write_json
-from speechact.model.frame import MotionFrame
 
 
 class SinkFailed(RuntimeError):

@@ -40,8 +40,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from speechact.frame import MotionFrame
 from speechact.model.features import SAMPLE_RATE_HZ, frame_last_sample
-from speechact.model.frame import MotionFrame
 
 # Margin of L above the algorithmic latency and the block: what a frame may spend between the
 # arrival of its last audio block and its release. Engine compute for that block (features, VAD
@@ -116,7 +116,7 @@ def playback_delay(engine, block_ms: float, *, margin_ms: float = MARGIN_MS) -> 
 
 def parse_delay_ms(value: str | None) -> float | str | None:
     """``--delay-ms``: "auto" (None), "off", or milliseconds >= 0 (float)."""
-    from speechact.model.errors import InputError
+    from speechact.errors import InputError
 
     if value is None or str(value).lower() == "auto":
         return None
@@ -542,7 +542,7 @@ def session_from_args(
     engine: the ``MotionEngine`` (L's algorithmic part). play_auto: with neither --play nor
     --no-play, play when an output device exists (demo, say); else only with --play or
     --play-device. Prints L and the playback choice on ``out``."""
-    from speechact.model.errors import InputError
+    from speechact.errors import InputError
 
     out = out if out is not None else sys.stderr
     delay = parse_delay_ms(getattr(args, "delay_ms", None))

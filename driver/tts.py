@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from speechact.driver.audio import block_samples
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 
 ESPEAK_EXECUTABLE = "espeak-ng"

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.fileio import atomic_path, atomic_write_json
 
 FORMAT = "speechact-checkpoint"

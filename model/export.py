@@ -52,10 +52,10 @@ import torch
 from torch import nn
 
 from speechact import __version__
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
 from speechact.model.body import layout
 from speechact.model.body.points import PointSet
-from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig
 from speechact.model.fileio import atomic_write_json
 from speechact.model.runtime import (

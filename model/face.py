@@ -25,9 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.data.motion import SAMPLES_PER_FRAME
-from speechact.model.errors import InputError
 from speechact.model.vqvae import CacheCursor, CausalConv1d, CausalStack, cache_shapes
 
 ENCODERS = ("mfcc", "wav2vec2")

@@ -56,9 +56,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from speechact.frame import VISEME_NAMES, MotionFrame
 from speechact.model.body import layout
 from speechact.model.features import SAMPLE_RATE_HZ
-from speechact.model.frame import VISEME_NAMES, MotionFrame
 
 __all__ = [
     "VISEME_NAMES",

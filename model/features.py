@@ -72,8 +72,8 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body.layout import MOTION_FPS
-from speechact.model.errors import InputError
 
 SAMPLE_RATE_HZ = 16000
 SAMPLES_PER_FRAME = SAMPLE_RATE_HZ / MOTION_FPS  # 533.33..., fractional on purpose

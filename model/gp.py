@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.torch_rotations import sixd_to_aa
 
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)

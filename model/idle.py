@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 
 FPS = layout.MOTION_FPS

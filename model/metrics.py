@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 
 MOTION_FPS = layout.MOTION_FPS  # 30
 AUDIO_SAMPLE_RATE_HZ = 16000

@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from speechact.model.errors import InputError, reject_unknown_keys
+from speechact.errors import InputError, reject_unknown_keys
 
 __all__ = [
     "MultiScaleRetention",

@@ -24,7 +24,7 @@ from typing import Any
 
 import yaml
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 # Pure-Python PyYAML parses dense YAML at roughly 50-150 kB/s (libyaml's CSafeLoader is not used:
 # deep nesting crashes it), so the caps bound the work to about a second. A robot description

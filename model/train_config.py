@@ -28,8 +28,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from speechact.errors import InputError
 from speechact.model.body.models import KEYPOINT_JOINTS
-from speechact.model.errors import InputError
 from speechact.model.face import FaceConfig
 from speechact.model.features import MfccConfig
 from speechact.model.gp import GPConfig

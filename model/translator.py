@@ -46,7 +46,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from speechact.model.errors import InputError, reject_unknown_keys
+from speechact.errors import InputError, reject_unknown_keys
 from speechact.model.retention import RetentionConfig, RetNet
 from speechact.model.retention import rotary_cos_sin as _retention_cos_sin
 from speechact.model.vqvae import CacheCursor, CausalConv1d, CausalStack, cache_shapes

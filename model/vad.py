@@ -60,9 +60,9 @@ from typing import Protocol
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model import features as _features
 from speechact.model.body.layout import MOTION_FPS
-from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig, num_frames
 
 # Silero VAD's own decision threshold (its `get_speech_timestamps` default): a frame with a

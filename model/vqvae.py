@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 
 @dataclass(frozen=True)

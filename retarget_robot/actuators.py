@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.protocols.mit import (  # noqa: F401 - the codec's old import path
     DAMIAO_STATES,
     MIT_CLEAR,

@@ -28,7 +28,7 @@ import json
 import numbers
 from pathlib import Path
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.actuators import FeetechModel
 
 MOTOR_KEYS = ("id", "drive_mode", "homing_offset", "range_min", "range_max")

@@ -65,7 +65,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 SHOULDER_BELOW_NECK_M = 0.04  # the viewer's shoulder height below the neck base
 DEFAULT_MARGIN_M = 0.02

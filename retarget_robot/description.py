@@ -72,8 +72,8 @@ import numbers
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.strict_yaml import load_yaml_file
 from speechact.retarget_robot.actuators import (
     ACTUATOR_MODELS,

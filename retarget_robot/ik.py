@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.kinematics import Chain
 
 # SMPL-X torso axes (x = the body's left, y = up, z = forward) -> a URDF base link's axes

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 MOVING = ("revolute", "continuous", "prismatic")
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 MAX_URDF_BYTES = 8 * 1024 * 1024  # a URDF is a few kB to a few hundred kB; meshes are separate files
 # Joint types whose angle a servo can drive (continuous: revolute without limits).

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 FAULT_KINDS = ("silent", "mute", "overload", "overheat", "crc", "late", "reject", "vanish")
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import can
 
 from speechact.driver.bus.base import BusDisconnected
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.protocols.mit import DAMIAO_STATES, MIT_EXIT, MIT_REPLY_FORMATS, unpack_mit_reply
 from speechact.retarget_robot.actuators import MIT_MODELS
 

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from speechact.driver.bus.spec import BusSpec, parse_can_spec, parse_serial_spec
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 MOCK_LATENCY_TIMER_MS = 4.0  # a pseudo-terminal has no USB latency timer
 MOCK_REPLY_TIMEOUT_MS = 15.0  # in-process virtual CAN: thread scheduling, not the wire, sets the delay

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.protocols.dynamixel import BAUD_RATES
 from speechact.protocols.feetech import BAUD_RATES as FEETECH_BAUD_RATES
 

@@ -8,7 +8,7 @@ import dataclasses
 import json
 import math
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DESCRIPTION = """\
 Talk to a real bus.

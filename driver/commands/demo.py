@@ -15,7 +15,7 @@ from pathlib import Path
 
 from speechact.driver import sync
 from speechact.driver.commands.options import add_expressiveness_argument
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DEMO_SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"
 DEMO_ROBOT = "dxl_upper_body.yaml"

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from speechact.driver.commands.options import add_hold_arguments, hold_from_args
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DESCRIPTION = """\
 Score generated motion the way the SpeechAct paper does, next to the ground truth (the floor)

@@ -64,7 +64,7 @@ def register(sub) -> None:
 def run(args) -> int:
     """``speechact export``: export, check and put the model directory in place, print the sizes;
     0 when done. Raises ``InputError`` for bad options or checkpoints that do not belong together."""
-    from speechact.model.errors import InputError
+    from speechact.errors import InputError
     from speechact.model.export import export_model
     from speechact.model.runtime import CodeHold, hold_override
 

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from speechact.driver.commands.options import add_expressiveness_argument, add_hold_arguments, hold_from_args
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 # Audio block pushed into the engine per step. The motion does not depend on it (the engine's
 # output is the same for any block size); 1 s keeps the per-block overhead negligible.

@@ -7,7 +7,7 @@ import ipaddress
 import sys
 import time
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DESCRIPTION = """\
 Serve the robot's buses from protocol-level simulators, so that your own setup (or another

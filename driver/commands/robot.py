@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DESCRIPTION = """\
 Check a robot description before it drives anything. `robot check` loads the YAML (and the URDF

@@ -10,7 +10,7 @@ from pathlib import Path
 from speechact.driver import sync
 from speechact.driver.commands.options import add_duration_argument, add_model_arguments, hold_from_args
 from speechact.driver.sinks import avatar, robot
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DESCRIPTION = """\
 Speak TEXT and move to it: text to speech (espeak-ng, or a Piper voice you downloaded) ->

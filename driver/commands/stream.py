@@ -7,7 +7,7 @@ import argparse
 from speechact.driver import sync
 from speechact.driver.commands.options import add_duration_argument, add_model_arguments
 from speechact.driver.sinks import avatar, robot
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DESCRIPTION = """\
 Stream motion to robots and avatars, chunk by chunk.

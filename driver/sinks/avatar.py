@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 VIEWER_DIR = Path(__file__).resolve().parent.parent / "viewer"
 TOKEN_ENV = "SPEECHACT_WS_TOKEN"

@@ -45,8 +45,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from speechact.frame import VISEME_NAMES, MotionFrame
 from speechact.model.body import layout
-from speechact.model.frame import VISEME_NAMES, MotionFrame
 
 SCHEMA = "speechact.avatar"
 SCHEMA_VERSION = 1

@@ -32,9 +32,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from speechact.driver.sinks.recorder import FrameRecorder, Staging
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.body.skeleton import Skeleton, default_skeleton, skeleton_from_body
-from speechact.model.errors import InputError
 from speechact.model.fileio import atomic_path
 
 CM_PER_M = 100.0

@@ -50,8 +50,8 @@ from speechact.driver.bus.base import Bus, BusDisconnected, BusError, ReconnectT
 from speechact.driver.bus.control import BusController
 from speechact.driver.bus.guard import Guard, GuardTarget, http_json
 from speechact.driver.stream import SinkFailed
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.retarget_robot.reachy_mini import (
     AXES,
     LIMITS,

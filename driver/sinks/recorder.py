@@ -28,11 +28,11 @@ from typing import TextIO
 
 import numpy as np
 
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
 from speechact.model.data.motion import FACE_TRACKS
-from speechact.model.errors import InputError
 from speechact.model.fileio import atomic_path, atomic_savez, write_new_file
-from speechact.model.frame import MotionFrame
 
 # Frames held in memory before they go to the staging files: 512 frames (17 s at 30 fps) of
 # 268 float32 values = 549 KB.

@@ -62,9 +62,9 @@ from speechact.driver.bus.registry import (  # noqa: F401 - the MOCK_* constants
 )
 from speechact.driver.bus.spec import SPEC_HELP, BusSpec, parse_bus_spec
 from speechact.driver.stream import SinkFailed
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body.skeleton import Skeleton, skeleton_from_body
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 from speechact.retarget_robot.description import Robot, load_robot
 from speechact.retarget_robot.retarget import Retargeter
 

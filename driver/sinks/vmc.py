@@ -52,10 +52,10 @@ from pythonosc.parsing.osc_types import IMMEDIATELY
 from pythonosc.udp_client import UDPClient
 from scipy.spatial.transform import Rotation
 
+from speechact.errors import InputError
+from speechact.frame import VISEME_NAMES, MotionFrame
 from speechact.model.body import layout
 from speechact.model.body.skeleton import Skeleton, default_skeleton
-from speechact.model.errors import InputError
-from speechact.model.frame import VISEME_NAMES, MotionFrame
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 39539

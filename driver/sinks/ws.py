@@ -78,9 +78,9 @@ from speechact.driver.sinks.ws_clients import CLIENT_SNDBUF_BYTES, ClientSet
 from speechact.driver.sinks.ws_http import HttpRoutes
 from speechact.driver.sinks.ws_log import MAX_CLIENT_LOG_LINES, ClientLog, OneLineLog
 from speechact.driver.sinks.ws_loop import LoopThread, StartTimeout
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body.skeleton import Skeleton, default_skeleton
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 
 # The protocol's and the access policy's names, re-exported: ``from speechact.driver.sinks.ws
 # import encode_json_frame, parse_endpoint`` and the like keep working.

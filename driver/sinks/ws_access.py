@@ -16,7 +16,7 @@ from typing import NamedTuple
 from urllib.parse import parse_qs
 
 from speechact.driver.sinks.avatar_protocol import FORMATS
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 DEFAULT_HOST = "127.0.0.1"
 # Origins accepted without being named: none (non-browser clients send no Origin header) and a

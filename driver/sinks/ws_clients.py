@@ -21,7 +21,7 @@ from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 
 from speechact.driver.sinks.avatar_protocol import encode_binary_frame, encode_json_frame
-from speechact.model.frame import MotionFrame
+from speechact.frame import MotionFrame
 
 # The kernel send buffer per client: with the client queue and websockets' write buffer this
 # bounds how stale a slow client's stream can get before frames are dropped.

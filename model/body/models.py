@@ -22,8 +22,8 @@ from typing import Protocol
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 
 # Jaw and eyes relative to the head joint, in the head's local frame (m). Approximations of the
 # SMPL-X neutral rest skeleton: the jaw hinge sits slightly below and in front of the head joint,

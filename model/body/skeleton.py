@@ -25,9 +25,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.body.rotations import aa_to_matrix, matrix_to_aa
-from speechact.model.errors import InputError
 
 NUM_HAND_JOINTS = 30  # 15 per hand, joints 25..54
 FIRST_HAND_JOINT = 25

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.data.motion import SAMPLES_PER_FRAME, check_alignment, load_motion_npz, load_wav_16k
-from speechact.model.errors import InputError
 from speechact.model.fileio import atomic_write
 
 SPLITS = ("train", "val", "test", "additional")

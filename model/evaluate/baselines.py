@@ -8,8 +8,8 @@ import math
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.evaluate.motion import Motion
 
 SHUFFLE_SEGMENT_FRAMES = 30  # 1 s pieces of the ground truth for the random-codes substitute

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model import metrics
-from speechact.model.errors import InputError
 from speechact.model.evaluate.motion import Motion, joints_of
 
 # Believable motion (issue #11): see :func:`motion_measures`.

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model import metrics
-from speechact.model.errors import InputError
 from speechact.model.evaluate.baselines import _SHUFFLED_SOURCE, mean_pose_motion, shuffled_segments_motion
 from speechact.model.evaluate.believable import RealReference, motion_measures, speech_mask, vad_info
 from speechact.model.evaluate.motion import Motion, generated_motion, joints_of

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from speechact.model.errors import NotBuiltError
+from speechact.errors import NotBuiltError
 
 RUNTIME_MODULE = "speechact.model.runtime"
 GENERATE_CALL = f"{RUNTIME_MODULE}.generate_offline(model_dir, audio, *, speaker, seed, temperature)"

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model import metrics
-from speechact.model.errors import InputError
 
 # The room-noise test clip (:func:`room_noise_clip`): levels are RMS in dB relative to 1.0 (a
 # full-scale square wave; a full-scale sine is -3 dBFS); speech pieces keep their own level.

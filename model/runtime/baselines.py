@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.runtime.generate import OFFLINE_PIECE_WINDOWS, _runner_for
 from speechact.model.runtime.runner import Runner, _zeros_state
 

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 if TYPE_CHECKING:  # metadata imports CodeHold from here
     from speechact.model.runtime.metadata import ModelMeta

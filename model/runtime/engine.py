@@ -30,8 +30,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.face_live import FaceLive
 from speechact.model.features import (
     SAMPLE_RATE_HZ,
@@ -40,7 +41,6 @@ from speechact.model.features import (
     lookahead_samples,
     num_frames,
 )
-from speechact.model.frame import MotionFrame
 from speechact.model.idle import LEVEL_FLOOR_DB, FrameLevelStream, check_expressiveness
 from speechact.model.runtime.decoding import CodeHold, _check_decoding, rotary_cos_sin, sample_code
 from speechact.model.runtime.metadata import resolve_speaker

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.face_live import face_arrays
 from speechact.model.features import SAMPLE_RATE_HZ, mfcc_frames, num_frames
 from speechact.model.idle import LEVEL_FLOOR_DB, frame_levels_db

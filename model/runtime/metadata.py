@@ -16,9 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.body.models import KEYPOINT_JOINTS
-from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig
 from speechact.model.runtime.decoding import CodeHold, check_hold
 

@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.runtime.metadata import (
     GRAPH_INPUTS,
     GRAPH_OUTPUTS,

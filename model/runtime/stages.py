@@ -3,8 +3,8 @@ with its lag, the idle stage, and the silence that completes a stream's last cod
 
 from __future__ import annotations
 
+from speechact.errors import InputError
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig, num_frames
 from speechact.model.idle import IdleLibrary, MotionShaper, check_expressiveness
 

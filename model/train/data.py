@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from speechact.errors import InputError
 from speechact.model.data.beat2 import Beat2Take, Beat2Windows, scan_beat2, speaker_table
-from speechact.model.errors import InputError
 from speechact.model.train_config import Recipe
 
 # Frames used at most to estimate normalisation statistics (strided over the training clips).

@@ -13,7 +13,7 @@ from datetime import timedelta
 import torch
 import torch.distributed as dist
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 
 PROCESS_GROUP_TIMEOUT = timedelta(minutes=30)
 

@@ -16,9 +16,9 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
 from speechact.model.body.models import load_body_model
-from speechact.model.errors import InputError
 from speechact.model.train.data import _to, scan_data
 from speechact.model.train.distributed import Dist, setup_distributed
 from speechact.model.train.face_stage import FaceStage

@@ -18,9 +18,9 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.features import mfcc_frames
 from speechact.model.train.data import StageData, TakeWalkSampler, _crop, _strided, check_windows
 from speechact.model.train.distributed import Dist

@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from speechact.errors import InputError
 from speechact.model.body.models import load_body_model
 from speechact.model.body.points import make_point_set
-from speechact.model.errors import InputError
 from speechact.model.gp import PointsToSMPLX
 from speechact.model.losses import (
     PART_NAMES,

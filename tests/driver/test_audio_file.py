@@ -19,7 +19,7 @@ from speechact.driver.audio import (
     load_audio_16k,
     open_audio_source,
 )
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from tests.conftest import LIBRIVOX, TAKE1
 
 WAV = TAKE1.with_suffix(".wav")

@@ -16,7 +16,7 @@ import pytest
 import soundfile as sf
 
 from speechact.driver.audio import MicAudioSource, block_samples, load_audio_16k, open_audio_source
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 from tests.conftest import DATA
 from tests.fakes.pulse import pulse_audio_module  # noqa: F401

@@ -13,7 +13,7 @@ import pytest
 import soundfile as sf
 
 from speechact.driver.audio import ClippingWarning, StdinAudioSource, open_audio_source
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from tests.conftest import TAKE1
 
 # Writes the bytes of argv[1] to stdout in irregular pieces (sizes not multiples of 4), with a

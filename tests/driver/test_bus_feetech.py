@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from speechact.driver.bus.base import BusDisconnected, BusError, CorruptReply, ServoError
 from speechact.driver.bus.feetech import PROFILE_MARGIN, FeetechBus, scan
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.protocols.feetech import (
     decode_sign_magnitude,
     encode_sign_magnitude,

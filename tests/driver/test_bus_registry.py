@@ -10,7 +10,7 @@ from speechact.driver.bus.base import Bus
 from speechact.driver.bus.registry import BUS_KINDS, bus_kind, known_kinds
 from speechact.driver.bus.spec import SPEC_HELP, parse_bus_spec
 from speechact.driver.sinks.robot import build_buses, guard_target
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.sim.faults import FaultSchedule
 

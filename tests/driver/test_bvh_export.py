@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from speechact.driver.sinks.bvh import BvhRecorder, save_bvh
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
 from speechact.model.body.models import load_body_model
 from speechact.model.body.rotations import aa_to_matrix
 from speechact.model.body.skeleton import default_skeleton, skeleton_from_body
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 from tests.conftest import TAKE1, TAKE2
 
 with warnings.catch_warnings():  # bvhio imports PyGLM the way PyGLM now warns about

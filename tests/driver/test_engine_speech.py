@@ -12,8 +12,8 @@ from speechact.driver.audio import FileAudioSource
 from speechact.driver.cli import main
 from speechact.driver.engine_source import EngineSource
 from speechact.driver.sinks.ws import encode_json_frame
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
-from speechact.model.frame import MotionFrame
 from speechact.model.runtime import DEFAULT_MODEL_DIR, MotionEngine, open_runner
 from tests.conftest import LIBRIVOX
 

@@ -14,7 +14,7 @@ import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 
 from speechact.driver.commands.mock_bus import DEFAULT_CAN_GROUP, check_can_group
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.protocols.mit import MIT_ENTER
 from speechact.sim.mit_motors import IPV6_MULTICAST_ALL, MitMotorBank, is_interface_local
 

@@ -23,7 +23,7 @@ import pytest
 
 from speechact.driver.audio import load_audio_16k
 from speechact.driver.playback import OUTPUT_BLOCK_S, Playback
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import SAMPLE_RATE_HZ
 from tests.conftest import DATA
 from tests.fakes.pulse import MonitorRecorder, pulse_audio_module  # noqa: F401

@@ -77,7 +77,7 @@ WATCHDOG = (
 import json, time
 import numpy as np
 from speechact.driver.sinks.reachy_mini import ReachyMiniSink
-from speechact.model.frame import MotionFrame
+from speechact.frame import MotionFrame
 port, take = int(sys.argv[2]), sys.argv[3]
 z = np.load(take)
 sink = ReachyMiniSink("127.0.0.1", port)
@@ -122,7 +122,7 @@ RESTART = (
 import json, threading, time
 import numpy as np
 from speechact.driver.sinks.reachy_mini import ReachyMiniBus, ReachyMiniSink
-from speechact.model.frame import MotionFrame
+from speechact.frame import MotionFrame
 port, take, budget = int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
 z = np.load(take)
 n = len(z["poses"])

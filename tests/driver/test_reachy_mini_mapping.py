@@ -16,9 +16,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 from speechact.retarget_robot import reachy_mini as rm
 
 DATA = Path(__file__).resolve().parents[1] / "data"

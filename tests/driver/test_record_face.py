@@ -13,8 +13,8 @@ import pytest
 from speechact.driver.audio import load_audio_16k
 from speechact.driver.sinks.recorder import NpzRecorder
 from speechact.driver.sources import MotionFileSource
+from speechact.errors import InputError
 from speechact.model.data.motion import FACE_TRACKS, load_motion_npz
-from speechact.model.errors import InputError
 from speechact.model.face_live import FaceLive
 from tests.conftest import TAKE1
 

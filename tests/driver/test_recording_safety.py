@@ -19,9 +19,9 @@ from speechact.driver.cli import main
 from speechact.driver.sinks.bvh import BvhRecorder, save_bvh
 from speechact.driver.sinks.recorder import NpzRecorder, partial_path, save_beat2_npz
 from speechact.driver.stream import run_stream
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model import fileio
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 from speechact.model.runtime import MotionEngine, OnnxRunner
 from tests.conftest import TAKE1
 from tests.fakes.tiny_model import tiny_model

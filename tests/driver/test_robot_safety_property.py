@@ -11,11 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from speechact.driver.sinks.robot import frame_targets, make_robot_sink
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
 from speechact.model.body.models import load_body_model
 from speechact.model.body.skeleton import skeleton_from_body
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.frame import MotionFrame
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.retarget_robot.retarget import Retargeter
 from speechact.retarget_robot.safety import JointLimits, Supervisor

@@ -9,9 +9,9 @@ import time
 import numpy as np
 
 from speechact.driver.sinks.robot import make_robot_sink
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.frame import MotionFrame
 from speechact.retarget_robot.description import example_robot_path
 from tests.conftest import TAKE1
 

@@ -15,7 +15,7 @@ import pytest
 
 from speechact.driver import tts
 from speechact.driver.cli import build_parser
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from tests.fakes.no_torch import CLI_WITHOUT_TORCH
 
 ROBOT = Path(__file__).resolve().parents[2] / "config" / "robots" / "dxl_upper_body.yaml"

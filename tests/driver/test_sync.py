@@ -14,10 +14,10 @@ import pytest
 import speechact.driver.sinks.ws  # noqa: F401  (imported outside capsys: see below)
 from speechact.driver import sync
 from speechact.driver.stream import SinkFailed, exit_status, run_stream
+from speechact.frame import MotionFrame
 from speechact.model import features as feat
 from speechact.model.body import layout
 from speechact.model.features import SAMPLE_RATE_HZ, MfccConfig
-from speechact.model.frame import MotionFrame
 
 FRAME_S = 1 / layout.MOTION_FPS
 
@@ -100,7 +100,7 @@ def test_playback_delay_adds_a_block_and_the_margin_and_parses_the_option():
     assert pd.as_dict()["playback_delay_ms"] == pytest.approx(1e3 * pd.delay_s)
     assert sync.parse_delay_ms("auto") is None and sync.parse_delay_ms("OFF") == "off"
     assert sync.parse_delay_ms("150") == 150.0
-    from speechact.model.errors import InputError
+    from speechact.errors import InputError
 
     for bad in ("-1", "nan", "soon"):
         with pytest.raises(InputError, match="--delay-ms"):

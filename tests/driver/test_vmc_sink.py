@@ -15,10 +15,10 @@ from scipy.spatial.transform import Rotation
 from speechact.driver.sinks import avatar
 from speechact.driver.sinks.vmc import UNITY_BONES, VmcSink
 from speechact.driver.sources import MotionFileSource
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
 from speechact.model.body.skeleton import default_skeleton
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 from tests.conftest import TAKE1
 
 TIMEOUT_S = 5.0

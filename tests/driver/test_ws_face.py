@@ -13,9 +13,9 @@ from websockets.sync.client import connect
 from speechact.driver.audio import load_audio_16k
 from speechact.driver.sinks.ws import SCHEMA_VERSION, WebSocketSink
 from speechact.driver.sources import MotionFileSource
+from speechact.frame import VISEME_NAMES
 from speechact.model.body import layout
 from speechact.model.face_live import FaceLive
-from speechact.model.frame import VISEME_NAMES
 from tests.conftest import TAKE1
 
 TIMEOUT_S = 10.0

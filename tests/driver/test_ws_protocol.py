@@ -9,8 +9,8 @@ import sys
 import numpy as np
 
 from speechact.driver.sinks import avatar_protocol as proto
+from speechact.frame import MotionFrame
 from speechact.model.body import layout
-from speechact.model.frame import MotionFrame
 
 # In a fresh interpreter: the module and everything it imports leave websockets unloaded.
 NO_WEBSOCKETS = (

@@ -25,10 +25,10 @@ from websockets.sync.client import connect
 from speechact.driver.sinks import avatar
 from speechact.driver.sinks.ws import BINARY_BYTES, WebSocketSink, decode_binary_frame, parse_endpoint
 from speechact.driver.sources import MotionFileSource
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.body.skeleton import default_skeleton
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.errors import InputError
 from tests.conftest import TAKE1
 
 NPZ = TAKE1.with_suffix(".npz")
@@ -289,7 +289,7 @@ def test_garbage_closes_that_client_with_a_reason(sink, frames, garbage, code, r
 
 
 def test_non_finite_frames_are_skipped_not_sent(sink, frames):
-    from speechact.model.frame import MotionFrame
+    from speechact.frame import MotionFrame
 
     with connect(sink.url, open_timeout=TIMEOUT_S) as ws:
         ws.recv(timeout=TIMEOUT_S)

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import soundfile as sf
 
+from speechact.errors import InputError
 from speechact.model.body.models import load_body_model
 from speechact.model.body.points import make_point_set
 from speechact.model.data.beat2 import Beat2Windows, scan_beat2
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.errors import InputError
 from tests.conftest import TAKE1, TAKE2
 
 

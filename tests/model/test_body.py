@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from speechact.errors import InputError
 from speechact.model.body import layout, rotations
 from speechact.model.body.models import KEYPOINT_JOINTS, SmplxFileBody, load_body_model
 from speechact.model.body.points import PointSet, farthest_point_sampling, hybrid_points, make_point_set
 from speechact.model.data.motion import load_motion_npz
-from speechact.model.errors import InputError
 from tests.conftest import TAKE1
 
 finite = st.floats(-3.0, 3.0, allow_nan=False, width=64)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from speechact.driver.audio import load_audio_16k
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.runtime import (
     METADATA_FILE,
     CodeHold,

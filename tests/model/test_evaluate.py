@@ -8,10 +8,10 @@ import shutil
 import numpy as np
 import pytest
 
+from speechact.errors import InputError, NotBuiltError
 from speechact.model import evaluate, metrics
 from speechact.model.body.models import load_body_model
 from speechact.model.data.motion import load_motion_npz, load_wav_16k
-from speechact.model.errors import InputError, NotBuiltError
 from tests.conftest import TAKE1, TAKE2
 
 

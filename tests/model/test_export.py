@@ -13,8 +13,8 @@ import torch
 
 from speechact.driver.audio import load_audio_16k
 from speechact.driver.cli import main
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
-from speechact.model.errors import InputError
 from speechact.model.export import export_model, load_bundle, write_random_checkpoints
 from speechact.model.runtime import EXPORT_FORMAT_VERSION, GRAPHS, METADATA_FILE, OnnxRunner, generate_offline
 from tests.conftest import TAKE1

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
 from speechact.model.body import layout
-from speechact.model.errors import InputError
 from speechact.model.face import FROZEN_PREFIX, FaceConfig, FaceGenerator
 from speechact.model.losses import face_loss
 from tests.model.tolerance import assert_f32_close, torch_reductions

@@ -13,10 +13,10 @@ import pytest
 import soundfile as sf
 
 from speechact.driver.audio import load_audio_16k
+from speechact.frame import VISEME_NAMES
 from speechact.model import face_live
 from speechact.model.body import layout
 from speechact.model.face_live import FaceLive, face_arrays
-from speechact.model.frame import VISEME_NAMES
 from speechact.model.runtime import DEFAULT_MODEL_DIR, MotionEngine, generate_offline, open_runner
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.retarget_robot.retarget import Retargeter
@@ -312,7 +312,7 @@ def test_the_mouth_follows_the_words(runner):
 
 def test_robot_mouth_without_a_face_stage_follows_the_jaw():
     from speechact.driver.sinks.robot import frame_targets
-    from speechact.model.frame import MotionFrame
+    from speechact.frame import MotionFrame
 
     robot = load_robot(example_robot_path("dxl_upper_body"))
     mouth = robot.joint_names.index("mouth")

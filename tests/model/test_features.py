@@ -12,7 +12,7 @@ import soundfile as sf
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import (
     SAMPLES_PER_FRAME,
     MfccConfig,

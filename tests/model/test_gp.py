@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from speechact.errors import InputError
 from speechact.model import torch_rotations as tr
 from speechact.model.body import layout
 from speechact.model.body import rotations as npr
 from speechact.model.body.models import load_body_model
 from speechact.model.body.points import make_point_set
 from speechact.model.data.beat2 import Beat2Windows, scan_beat2
-from speechact.model.errors import InputError
 from speechact.model.gp import GPConfig, PointsToSMPLX
 from speechact.model.losses import gp_loss
 from tests.conftest import TAKE1, TAKE2

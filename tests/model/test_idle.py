@@ -13,10 +13,10 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from speechact.driver.audio import load_audio_16k
+from speechact.errors import InputError
 from speechact.model import evaluate, idle, metrics
 from speechact.model.body import layout
 from speechact.model.body.models import load_body_model
-from speechact.model.errors import InputError
 from speechact.model.runtime import DEFAULT_MODEL_DIR, MotionEngine, generate_offline, open_runner
 from tests.conftest import DATA, LIBRIVOX
 from tests.model.streaming import push_in_blocks

@@ -10,11 +10,11 @@ import torch
 import torch.nn.functional as F
 import yaml
 
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
 from speechact.model import losses
 from speechact.model.body.models import load_body_model
 from speechact.model.body.points import make_point_set
-from speechact.model.errors import InputError
 from speechact.model.train import train_stage
 from speechact.model.train_config import VQVAETrain
 from tests.model.test_train import OVERFIT, flat_beat2

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from speechact.errors import InputError
 from speechact.model import evaluate, metrics
 from speechact.model.body import layout
 from speechact.model.body.models import SmplxFileBody, load_body_model
 from speechact.model.data.motion import load_motion_npz, load_wav_16k
-from speechact.model.errors import InputError
 from tests.conftest import TAKE1, TAKE2
 
 FPS = metrics.MOTION_FPS

@@ -10,8 +10,8 @@ import zipfile
 import numpy as np
 import pytest
 
+from speechact.errors import InputError
 from speechact.model.data.motion import MAX_MOTION_FRAMES, load_motion_npz
-from speechact.model.errors import InputError
 from tests.conftest import TAKE1
 
 

@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.retention import (
     RetentionConfig,
     RetNet,

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from speechact.driver.audio import load_audio_16k
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.features import frames_complete, num_frames
 from speechact.model.retention import rotary_cos_sin_np
 from speechact.model.runtime import (

@@ -6,7 +6,7 @@ import glob
 
 import pytest
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.strict_yaml import load_yaml_file, load_yaml_text
 from speechact.model.train_config import load_recipe
 

@@ -17,9 +17,9 @@ import torch
 import yaml
 
 from speechact.driver.cli import main as cli_main
+from speechact.errors import InputError
 from speechact.model import checkpoint as ckpt
 from speechact.model.body.models import KEYPOINT_JOINTS
-from speechact.model.errors import InputError
 from speechact.model.features import MfccConfig, mfcc_frames
 from speechact.model.train import train_stage
 from tests.conftest import TAKE1, TAKE2

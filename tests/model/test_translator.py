@@ -13,7 +13,7 @@ import soundfile as sf
 import torch
 import torch.nn.functional as F
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.retention import RetentionConfig
 from speechact.model.translator import (
     FeatureQueue,

@@ -11,11 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from speechact.errors import InputError
+from speechact.frame import MotionFrame
 from speechact.model import evaluate, features, vad
 from speechact.model.body import layout
 from speechact.model.data.motion import load_wav_16k
-from speechact.model.errors import InputError
-from speechact.model.frame import MotionFrame
 from tests.conftest import DATA, TAKE1
 from tests.fakes.no_torch import BLOCK_TORCH
 

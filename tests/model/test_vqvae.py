@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.model.vqvae import VQVAE, Quantizer, VQVAEConfig
 from tests.model.tolerance import assert_f32_close, torch_reductions
 

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from speechact.errors import InputError
 from speechact.model.data.motion import load_body_poses
-from speechact.model.errors import InputError
 from speechact.model.strict_yaml import load_yaml_file
 from speechact.retarget_robot.collision import segment_distances
 from speechact.retarget_robot.description import example_robot_path, load_robot, robot_from_dict

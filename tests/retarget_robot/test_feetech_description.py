@@ -8,7 +8,7 @@ import json
 import pytest
 import yaml
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.actuators import FEETECH_MODELS, FeetechModel
 from speechact.retarget_robot.calibration import apply_lerobot_calibration
 from speechact.retarget_robot.description import DirectionSource, example_robot_path, load_robot

@@ -17,9 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from speechact.errors import InputError
 from speechact.model.body import layout
 from speechact.model.data.motion import load_body_poses
-from speechact.model.errors import InputError
 from speechact.model.strict_yaml import load_yaml_file
 from speechact.retarget_robot.description import example_robot_path, load_robot, robot_from_dict
 from speechact.retarget_robot.ik import SMPL_TO_REP103, ArmIk, IkWeights, parse_ik_section

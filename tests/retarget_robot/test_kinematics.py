@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yourdfpy  # a dependency (pyproject): the reference FK; these tests must run, not skip
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.kinematics import Chain
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -9,7 +9,7 @@ import time
 import pytest
 import yaml
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.actuators import DynamixelModel, MitModel
 from speechact.retarget_robot.description import (
     DirectionSource,

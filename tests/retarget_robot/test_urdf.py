@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from speechact.model.errors import InputError
+from speechact.errors import InputError
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.retarget_robot.retarget import arm_rotation
 from speechact.retarget_robot.urdf import load_urdf
@@ -269,7 +269,7 @@ def test_without_yourdfpy_a_urdf_description_says_what_to_install(tmp_path):
     code = (
         "import sys\n"
         "sys.modules['yourdfpy'] = None  # as if not installed\n"
-        "from speechact.model.errors import InputError\n"
+        "from speechact.errors import InputError\n"
         "from speechact.retarget_robot.description import example_robot_path, load_robot\n"
         "load_robot(example_robot_path('dxl_upper_body'))\n"
         "try:\n"

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from speechact.errors import InputError
 from speechact.model.data.motion import load_body_poses
-from speechact.model.errors import InputError
 from speechact.retarget_robot.collision import UrdfCollisionModel, _shape_capsules, segment_distances
 from speechact.retarget_robot.description import example_robot_path, load_robot
 from speechact.retarget_robot.retarget import Retargeter
