@@ -169,6 +169,26 @@ def segment_distances(p1, q1, p2, q2) -> np.ndarray:
     return np.sqrt((gap * gap).sum(-1))
 
 
+def _ignored_pairs(where: str, raw: dict, links, parent_of, missing: str) -> set[frozenset]:
+    """The ``collision: ignore: [[link, link], ...]`` pairs as frozensets, checked: each entry two
+    of ``links`` (else ``InputError`` ending in ``missing``), not the same or joined links
+    (``parent_of(link)``: the link each one is joined to)."""
+    ignore = raw.get("ignore", [])
+    if not isinstance(ignore, list):
+        raise InputError(f"{where}: key 'ignore' must be a list of [link, link] pairs, got {ignore!r}")
+    ignored: set[frozenset] = set()
+    for pair in ignore:
+        if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
+            raise InputError(f"{where}: key 'ignore': each entry must be [link, link], got {pair!r}")
+        for x in pair:
+            if x not in links:
+                raise InputError(f"{where}: key 'ignore': link {x!r} {missing}")
+        if pair[0] == pair[1] or parent_of(pair[0]) == pair[1] or parent_of(pair[1]) == pair[0]:
+            raise InputError(f"{where}: key 'ignore': {pair} are joined links (never checked)")
+        ignored.add(frozenset(pair))
+    return ignored
+
+
 @dataclass(frozen=True)
 class Capsule:
     """One collision capsule: the segment ``a``-``b`` (m, in ``frame``) swept by a sphere of ``radius``
@@ -285,21 +305,9 @@ class CollisionModel:
         self.capsules = tuple(caps)
         self.links = tuple(dict.fromkeys(c.link for c in caps))
 
-        ignore = raw.get("ignore", [])
-        if not isinstance(ignore, list):
-            raise InputError(f"{w}: key 'ignore' must be a list of [link, link] pairs, got {ignore!r}")
-        ignored: set[frozenset] = set()
-        for pair in ignore:
-            if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
-                raise InputError(f"{w}: key 'ignore': each entry must be [link, link], got {pair!r}")
-            for x in pair:
-                if x not in self.links:
-                    raise InputError(
-                        f"{w}: key 'ignore': link {x!r} is not in this robot; links: {list(self.links)}"
-                    )
-            if pair[0] == pair[1] or PARENT.get(pair[0]) == pair[1] or PARENT.get(pair[1]) == pair[0]:
-                raise InputError(f"{w}: key 'ignore': {pair} are joined links (never checked)")
-            ignored.add(frozenset(pair))
+        ignored = _ignored_pairs(
+            w, raw, self.links, PARENT.get, f"is not in this robot; links: {list(self.links)}"
+        )
         pi, pj, names = [], [], []
         for a in range(len(caps)):
             for b in range(a + 1, len(caps)):
@@ -679,22 +687,13 @@ class UrdfCollisionModel:
             return None
 
         gp = {link: geo_parent(link) for link in self.links}
-        ignore = raw.get("ignore", [])
-        if not isinstance(ignore, list):
-            raise InputError(f"{w}: key 'ignore' must be a list of [link, link] pairs, got {ignore!r}")
-        ignored: set[frozenset] = set()
-        for pair in ignore:
-            if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
-                raise InputError(f"{w}: key 'ignore': each entry must be [link, link], got {pair!r}")
-            for x in pair:
-                if x not in self.links:
-                    raise InputError(
-                        f"{w}: key 'ignore': link {x!r} has no collision shapes in the URDF; "
-                        f"links with capsules: {list(self.links)}"
-                    )
-            if pair[0] == pair[1] or gp.get(pair[0]) == pair[1] or gp.get(pair[1]) == pair[0]:
-                raise InputError(f"{w}: key 'ignore': {pair} are joined links (never checked)")
-            ignored.add(frozenset(pair))
+        ignored = _ignored_pairs(
+            w,
+            raw,
+            self.links,
+            gp.get,
+            f"has no collision shapes in the URDF; links with capsules: {list(self.links)}",
+        )
         pi, pj, names = [], [], []
         for a in range(len(caps)):
             for b in range(a + 1, len(caps)):
