@@ -189,6 +189,23 @@ def _ignored_pairs(where: str, raw: dict, links, parent_of, missing: str) -> set
     return ignored
 
 
+class _Clearance:
+    """``clearance`` and ``clearance_detail`` from a model's ``pair_distances`` (shared by the
+    YAML and the URDF capsule models: ``_pi`` the checked pairs, ``pair_links`` their links)."""
+
+    def clearance(self, q: np.ndarray) -> np.ndarray:
+        """(K,) the smallest surface distance over the checked pairs (inf when none)."""
+        q = np.atleast_2d(q)
+        if not len(self._pi):
+            return np.full(q.shape[0], np.inf)
+        return self.pair_distances(q).min(axis=1)
+
+    def clearance_detail(self, q: np.ndarray) -> tuple[np.ndarray, tuple[str, str]]:
+        """(clearance (K,), the closest pair of the first configuration)."""
+        d = self.pair_distances(np.atleast_2d(q))
+        return d.min(axis=1), self.pair_links[int(np.argmin(d[0]))]
+
+
 @dataclass(frozen=True)
 class Capsule:
     """One collision capsule: the segment ``a``-``b`` (m, in ``frame``) swept by a sphere of ``radius``
@@ -207,7 +224,7 @@ for _s in ("l", "r"):
     PARENT[f"{_s}_hand"] = f"{_s}_forearm"
 
 
-class CollisionModel:
+class CollisionModel(_Clearance):
     """The capsules of one robot and its forward kinematics (see the module docstring).
 
     Built by ``from_robot(robot, raw)`` (``raw``: the YAML ``collision:`` mapping or None).
@@ -432,18 +449,6 @@ class CollisionModel:
         a, b = pts[:, self._pi], pts[:, self._pj]
         return segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - self._rsum
 
-    def clearance(self, q: np.ndarray) -> np.ndarray:
-        """(K,) the smallest surface distance over the checked pairs (inf when none)."""
-        q = np.atleast_2d(q)
-        if not len(self._pi):
-            return np.full(q.shape[0], np.inf)
-        return self.pair_distances(q).min(axis=1)
-
-    def clearance_detail(self, q: np.ndarray) -> tuple[np.ndarray, tuple[str, str]]:
-        """(clearance (K,), the closest pair of the first configuration)."""
-        d = self.pair_distances(np.atleast_2d(q))
-        return d.min(axis=1), self.pair_links[int(np.argmin(d[0]))]
-
 
 class CollisionGuard:
     """The guard of one bus: its joints (``names``, a subset of the robot's) in its order.
@@ -611,7 +616,7 @@ def _shape_capsules(shape) -> list[tuple[np.ndarray, np.ndarray, float]]:
     return []  # mesh: not loaded
 
 
-class UrdfCollisionModel:
+class UrdfCollisionModel(_Clearance):
     """Capsules from a URDF's collision shapes, posed by its kinematics (see the module docstring).
 
     Same interface as ``CollisionModel``: ``clearance(q)`` per configuration (rows of q, servo
@@ -821,15 +826,3 @@ class UrdfCollisionModel:
                 segment_distances(a[..., 0, :], a[..., 1, :], b[..., 0, :], b[..., 1, :]) - self._rsum[cols]
             )
         return out
-
-    def clearance(self, q: np.ndarray) -> np.ndarray:
-        """(K,) the smallest surface distance over the checked pairs (inf when none)."""
-        q = np.atleast_2d(q)
-        if not len(self._pi):
-            return np.full(q.shape[0], np.inf)
-        return self.pair_distances(q).min(axis=1)
-
-    def clearance_detail(self, q: np.ndarray) -> tuple[np.ndarray, tuple[str, str]]:
-        """(clearance (K,), the closest pair of the first configuration)."""
-        d = self.pair_distances(np.atleast_2d(q))
-        return d.min(axis=1), self.pair_links[int(np.argmin(d[0]))]
