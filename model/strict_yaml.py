@@ -216,13 +216,10 @@ def load_yaml_text(text: str, source: str) -> Any:
         raise InputError(f"{source}: {yaml_error_line(e)}") from None
 
 
-def load_yaml_file(path: str | Path, *, what: str = "config", max_bytes: int = MAX_FILE_BYTES) -> Any:
-    """Read a user's YAML file: at most ``max_bytes``, UTF-8, parsed with ``StrictLoader``.
-
-    ``what`` names the kind of file in messages ("robot description"). Raises ``InputError``
-    (one line naming the file) for a missing or unreadable file, one over the size cap,
-    bytes that are not UTF-8, and everything ``StrictLoader`` refuses.
-    """
+def read_user_file(path: str | Path, *, what: str, max_bytes: int, expected: str) -> bytes:
+    """The bytes of a user's file, at most ``max_bytes`` read (a pipe or a growing file has no size
+    to trust). ``InputError`` naming the file and ``what`` it is for a missing, unreadable or
+    oversized file, or a directory (``expected``: what should have been there)."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
@@ -231,17 +228,29 @@ def load_yaml_file(path: str | Path, *, what: str = "config", max_bytes: int = M
                 raise InputError(
                     f"{path}: {what} is {size} bytes; at most {max_bytes} ({max_bytes / 1024:g} KiB) are read"
                 )
-            data = f.read(max_bytes + 1)  # a pipe or a growing file has no size to trust
+            data = f.read(max_bytes + 1)
     except FileNotFoundError:
         raise InputError(f"{path}: {what} not found") from None
     except IsADirectoryError:
-        raise InputError(f"{path}: {what} is a directory, expected a YAML file") from None
+        raise InputError(f"{path}: {what} is a directory, expected {expected}") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read {what} ({e.strerror or e})") from None
     if len(data) > max_bytes:
         raise InputError(
             f"{path}: {what} is over {max_bytes} bytes ({max_bytes / 1024:g} KiB), the most that is read"
         )
+    return data
+
+
+def load_yaml_file(path: str | Path, *, what: str = "config", max_bytes: int = MAX_FILE_BYTES) -> Any:
+    """Read a user's YAML file: at most ``max_bytes``, UTF-8, parsed with ``StrictLoader``.
+
+    ``what`` names the kind of file in messages ("robot description"). Raises ``InputError``
+    (one line naming the file) for a missing or unreadable file, one over the size cap,
+    bytes that are not UTF-8, and everything ``StrictLoader`` refuses.
+    """
+    path = Path(path)
+    data = read_user_file(path, what=what, max_bytes=max_bytes, expected="a YAML file")
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as e:

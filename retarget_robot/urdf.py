@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from speechact.errors import InputError
+from speechact.model.strict_yaml import read_user_file
 
 MAX_URDF_BYTES = 8 * 1024 * 1024  # a URDF is a few kB to a few hundred kB; meshes are separate files
 # Joint types whose angle a servo can drive (continuous: revolute without limits).
@@ -287,16 +288,7 @@ def load_urdf(path: str | Path, *, named_by: str | None = None) -> UrdfModel:
     not loaded. ``named_by``: how the description named it (for the missing-yourdfpy error).
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: URDF file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read the URDF ({e.strerror or e})") from None
-    if len(data) > MAX_URDF_BYTES:
-        raise InputError(
-            f"{path}: URDF is {len(data)} bytes, more than {MAX_URDF_BYTES} (meshes go in separate files)"
-        )
+    data = read_user_file(path, what="URDF file", max_bytes=MAX_URDF_BYTES, expected="a .urdf file")
     yourdfpy = _import_yourdfpy(named_by or str(path))
     from lxml import etree  # a dependency of yourdfpy
 
